@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/nfqdrive demo --out $(OUT)
+	$(BIN)/nfqdrive curve --out $(OUT)/fig4
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run_all
