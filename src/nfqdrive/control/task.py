@@ -1,0 +1,120 @@
+"""The speed-control task of the paper's section II: state (I, U, E, w), actions dU, eq. (2).
+
+This module is the only place that knows the paper's cost function (eq. 2) and state layout.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from nfqdrive.plants.protocol import Reading
+
+#: Names and units of the state columns, in order.
+STATE_NAMES = ("current", "u", "error", "speed")
+STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
+
+
+@dataclass(frozen=True)
+class SpeedTaskConfig:
+    """The speed-control task (paper section II), shared by learning, control and evaluation."""
+
+    action_values: tuple[float, ...] = (-0.3, -0.1, -0.01, 0.0, 0.01, 0.1, 0.3)
+    """Integrating actions dU (normalised amplifier input per cycle); U_t = clip(U_{t-1} + dU)."""
+    band: float = 5.0
+    """Tolerance delta of eq. (2), rad/s: no cost while |w_d - w| < band."""
+    step_cost: float = 0.01
+    """Cost c of eq. (2) for one cycle outside the band (small, so Q fits a sigmoid's range)."""
+    u_min: float = -1.0
+    """Lower limit of the integrated output U (normalised)."""
+    u_max: float = 1.0
+    """Upper limit of the integrated output U (normalised)."""
+    episode_cycles: int = 100
+    """Cycles per episode (100 x 33 ms = 3.3 s in the paper)."""
+    target_fraction: float = 0.9
+    """Random targets are drawn uniformly within +- this fraction of the reachable speed."""
+    reachable_speed: float = 110.0
+    """Largest |target| the plant can hold, rad/s (set from the plant's steady-state curve)."""
+    state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
+    """Names of the state columns (I in A, U normalised, E and w in rad/s)."""
+
+    def __post_init__(self) -> None:
+        if len(self.action_values) == 0:
+            raise ValueError("action_values must hold at least one action dU")
+        if not all(math.isfinite(a) for a in self.action_values):
+            raise ValueError(f"action_values must be finite, got {self.action_values}")
+        if len(set(self.action_values)) != len(self.action_values):
+            raise ValueError(f"action_values must be distinct, got {self.action_values}")
+        if not self.band > 0.0:
+            raise ValueError(f"band (delta) must be > 0 rad/s, got {self.band}")
+        if not self.step_cost > 0.0:
+            raise ValueError(f"step_cost (c) must be > 0, got {self.step_cost}")
+        if not -1.0 <= self.u_min < self.u_max <= 1.0:
+            raise ValueError(
+                f"need -1 <= u_min < u_max <= 1, got u_min={self.u_min}, u_max={self.u_max}"
+            )
+        if self.episode_cycles < 1:
+            raise ValueError(f"episode_cycles must be >= 1, got {self.episode_cycles}")
+        if not 0.0 < self.target_fraction <= 1.0:
+            raise ValueError(f"target_fraction must be in (0, 1], got {self.target_fraction}")
+        if not self.reachable_speed > self.band:
+            raise ValueError(
+                f"reachable_speed must exceed the band, got {self.reachable_speed} rad/s"
+            )
+
+    def to_dict(self) -> dict:
+        """JSON-able dict of the init fields."""
+        data = asdict(self)
+        data.pop("state_names")
+        data["action_values"] = list(self.action_values)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SpeedTaskConfig:
+        """Inverse of :meth:`to_dict`."""
+        data = dict(data)
+        data.pop("state_names", None)
+        data["action_values"] = tuple(data["action_values"])
+        return cls(**data)
+
+
+class SpeedTask:
+    """State, action integration and cost of the speed-control task, vectorised over motors."""
+
+    def __init__(self, config: SpeedTaskConfig | None = None) -> None:
+        self.config = config if config is not None else SpeedTaskConfig()
+        self.action_values = np.asarray(self.config.action_values, dtype=float)
+
+    @property
+    def n_actions(self) -> int:
+        """Number of integrating actions."""
+        return int(self.action_values.size)
+
+    def state(self, reading: Reading, u: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The controller's input (I [A], U [normalised], E = w_d - w [rad/s], w [rad/s]),
+        shape (n_motors, 4)."""
+        return np.column_stack([reading.current, u, target - reading.speed, reading.speed])
+
+    def integrate(self, u: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """U_t = clip(U_{t-1} + dU[action], u_min, u_max) for action indices ``actions``."""
+        actions = np.asarray(actions)
+        if actions.size and (actions.min() < 0 or actions.max() >= self.n_actions):
+            raise ValueError(
+                f"action index out of range [0, {self.n_actions}): got {actions.tolist()}"
+            )
+        return np.clip(u + self.action_values[actions], self.config.u_min, self.config.u_max)
+
+    def outside_band(self, error: np.ndarray) -> np.ndarray:
+        """True where |E| >= band (eq. 2's second line)."""
+        return np.abs(error) >= self.config.band
+
+    def cost(self, states: np.ndarray) -> np.ndarray:
+        """Eq. (2): c(s) = 0 if |E| < band else c, for states of shape (N, 4)."""
+        return np.where(self.outside_band(states[:, 2]), self.config.step_cost, 0.0)
+
+    def sample_targets(self, rng: np.random.Generator, size: int) -> np.ndarray:
+        """Uniform random targets within +- target_fraction * reachable_speed, rad/s."""
+        limit = self.config.target_fraction * self.config.reachable_speed
+        return rng.uniform(-limit, limit, size)
