@@ -1,0 +1,463 @@
+"""Neural Fitted Q Iteration (the paper's fig. 3): pattern set, targets, Rprop epochs, one file.
+
+Read top to bottom: ``fit`` is the NFQ main loop; ``RpropTrainer`` is ``Rprop_training(P)``,
+full-batch training of the MLP with hand-written forward/backward passes and the four Rprop
+variants, written for speed on the paper's workload (300 epochs x 22 500 patterns).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from nfqdrive.nfq.config import NFQConfig
+from nfqdrive.nfq.qfunction import QFunction
+from nfqdrive.nfq.transitions import Transitions
+
+Callback = Callable[[int, float], Any]
+
+
+def fit(
+    transitions: Transitions,
+    action_values: Sequence[float] | np.ndarray,
+    config: NFQConfig,
+    iterations: int,
+    q: QFunction | None = None,
+    *,
+    goal_states: np.ndarray | None = None,
+    progress: bool = False,
+    callback: Callback | None = None,
+) -> QFunction:
+    """Run ``iterations`` NFQ iterations on a fixed set of transitions; return Q_N.
+
+    Args:
+        transitions: The sample set D (states ``(N, d)``, action indices, costs, next states,
+            terminal flags).
+        action_values: The value that enters the network for each action index, shape
+            ``(n_actions,)`` or ``(n_actions, k)``; e.g. the paper's dU set of 7 values.
+        config: Network, Rprop and iteration settings.
+        iterations: Number of NFQ iterations (pattern set -> Rprop training), >= 1.
+        q: Continue from this Q-function (the growing batch): its estimate gives the first
+            iteration's targets; unless ``config.reinit_each_iteration``, training also starts
+            from its weights and keeps its input scaling and target scale, which those weights
+            were trained for. Its action values and, when warm-starting, its architecture
+            must match.
+        goal_states: States inside the goal region, shape ``(M, d)``, for hint-to-goal
+            (``config.hint_to_goal`` > 0): that fraction of extra patterns (goal state,
+            random action, target 0) joins every pattern set.
+        progress: Show a progress bar (rich) with the training error.
+        callback: Called as ``callback(iteration, train_error)`` after every iteration;
+            ``train_error`` is the mean squared error of the network output against the
+            scaled, clipped targets after the last epoch (network units).
+
+    Returns:
+        The final Q-function; ``q.metadata["fit"]`` records the iteration count and errors.
+    """
+    # --- check inputs: every error names the problem ----------------------------------------
+    if not isinstance(transitions, Transitions):
+        raise TypeError(f"transitions must be a Transitions, got {type(transitions).__name__}")
+    if not isinstance(config, NFQConfig):
+        raise TypeError(f"config must be an NFQConfig, got {type(config).__name__}")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
+    av = _check_action_values(action_values, transitions)
+    n_actions = av.shape[0]
+    _check_costs(transitions, config)
+    if q is not None:
+        _check_continuation(q, av, transitions, config)
+    goals = _check_goal_states(goal_states, transitions, config)
+    rng = np.random.default_rng(config.seed)
+    warm_q = q if q is not None and not config.reinit_each_iteration else None
+
+    # --- the pattern inputs (s, a) are the same in every iteration ---------------------------
+    inputs = np.hstack([transitions.states, av[transitions.actions]])
+    n_hint = 0
+    if goals is not None:
+        # Hint-to-goal: artificial patterns from the goal region, target Q = 0.
+        n_hint = max(1, round(config.hint_to_goal * len(transitions)))
+        rows = rng.integers(goals.shape[0], size=n_hint)
+        hint_actions = rng.integers(n_actions, size=n_hint)
+        inputs = np.vstack([inputs, np.hstack([goals[rows], av[hint_actions]])])
+    if warm_q is not None:
+        offset, scale = warm_q.input_offset, warm_q.input_scale
+        target_scale = warm_q.target_scale
+    else:
+        offset, scale = _input_scaling(inputs[: len(transitions)], config.input_scaling)
+        target_scale = config.target_scale
+    sizes = [inputs.shape[1], *config.hidden, 1]
+    activations = [config.activation] * len(config.hidden) + [config.output_activation]
+    trainer = RpropTrainer((inputs - offset) * scale, sizes, activations, config)
+
+    def as_q(layers: list[tuple[np.ndarray, np.ndarray]]) -> QFunction:
+        return QFunction(layers, activations, av, input_offset=offset, input_scale=scale,
+                         target_scale=target_scale, config=config)
+
+    # --- init_MLP() -> Q_0 -------------------------------------------------------------------
+    layers = warm_q.layers if warm_q is not None else init_layers(sizes, config.init_range, rng)
+    if q is not None:
+        q_k: QFunction | None = q
+    else:
+        q_k = as_q(layers) if config.initial_q == "network" else None  # None: Q_0 = 0
+
+    history = list(q.metadata.get("fit", {}).get("train_errors", [])) if q is not None else []
+    bar = _Progress(iterations) if progress else None
+    try:
+        for k in range(iterations):
+            # --- generate_pattern_set: target = c + gamma * min_b Q_k(s', b) ------------------
+            if q_k is None:
+                bootstrap = np.zeros(len(transitions))
+            else:
+                bootstrap = q_k(transitions.next_states).min(axis=1)
+            # A terminal s' ends the task: its target is the transition's cost alone.
+            bootstrap[transitions.terminal] = 0.0
+            targets = transitions.costs + config.discount * bootstrap
+            net_targets = np.concatenate([targets, np.zeros(n_hint)]) * target_scale
+            if config.output_activation == "sigmoid" and config.target_clip is not None:
+                np.clip(net_targets, *config.target_clip, out=net_targets)
+
+            # --- Rprop_training(P) -> Q_{k+1} ---------------------------------------------
+            if config.reinit_each_iteration and k > 0:
+                layers = init_layers(sizes, config.init_range, rng)
+            layers, error = trainer.train(layers, net_targets, config.epochs)
+            q_k = as_q(layers)
+            history.append(error)
+            if callback is not None:
+                callback(k, error)
+            if bar is not None:
+                bar.advance(k, error)
+    finally:
+        if bar is not None:
+            bar.close()
+    assert q_k is not None
+    previous = q.metadata.get("fit", {}).get("iterations", 0) if q is not None else 0
+    q_k.metadata["fit"] = {
+        "iterations": int(previous) + iterations,
+        "train_errors": [float(e) for e in history],
+        "n_transitions": len(transitions),
+        "n_hint_patterns": n_hint,
+    }
+    return q_k
+
+
+def init_layers(
+    sizes: Sequence[int], init_range: float, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Weights and biases uniform in [-init_range, init_range], layer by layer (W then b)."""
+    layers = []
+    for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True):
+        w = rng.uniform(-init_range, init_range, size=(n_out, n_in))
+        b = rng.uniform(-init_range, init_range, size=n_out)
+        layers.append((w, b))
+    return layers
+
+
+class RpropTrainer:
+    """Full-batch MLP training with Rprop on one fixed input matrix (a pattern set's inputs).
+
+    Built once per ``fit`` (the inputs never change between NFQ iterations); ``train`` takes
+    initial weights and targets and runs the epochs. Why it is fast (see
+    ``benchmarks/bench_nfq.py`` for the numbers):
+
+    - feature-major buffers (units x patterns), preallocated, every op writes ``out=``;
+    - biases folded into the weight matrices through a constant row of ones in each
+      activation buffer, so a layer is one matmul and one in-place activation;
+    - no autograd: the backward pass is written out, the activation derivatives use torch's
+      fused ``sigmoid_backward``/``tanh_backward`` kernels;
+    - weight gradients (sums over 22 500 patterns, tiny outputs) are split into 16 chunks
+      and computed as one batched matmul plus a sum: ~3x faster than one long-K matmul;
+    - all parameters live in one flat vector, so the Rprop update is a handful of NumPy ops
+      on ~200 numbers that share memory with the torch tensors.
+
+    The MSE's constant factor 2/N is left out of the gradient: Rprop only uses its sign.
+    """
+
+    _CHUNKS = 16
+    _MIN_CHUNK = 512  # below 16 chunks of this size one plain matmul is as fast
+
+    def __init__(
+        self,
+        inputs: np.ndarray,
+        sizes: Sequence[int],
+        activations: Sequence[str],
+        config: NFQConfig,
+    ) -> None:
+        self.config = config
+        dtype = {"float32": torch.float32, "float64": torch.float64}[config.dtype]
+        self.np_dtype = np.float32 if dtype == torch.float32 else np.float64
+        n, n_in = inputs.shape
+        if n_in != sizes[0] or sizes[-1] != 1:
+            raise ValueError(f"inputs of width {n_in} do not fit layer sizes {list(sizes)}")
+        self.n = n
+        self.sizes = list(sizes)
+        self.activations = list(activations)
+        chunks = self._CHUNKS if n >= self._CHUNKS * self._MIN_CHUNK else 1
+        self.chunks = chunks
+        n_pad = -(-n // chunks) * chunks  # padded columns carry a zero error (mask)
+        self.n_pad = n_pad
+        n_layers = len(sizes) - 1
+
+        # a[l]: input to layer l, (sizes[l] + 1, n_pad), last row ones (bias input)
+        self.a = []
+        for width in sizes[:-1]:
+            buf = torch.zeros(width + 1, n_pad, dtype=dtype)
+            buf[width] = 1.0
+            self.a.append(buf)
+        self.a[0][: sizes[0], :n] = torch.from_numpy(np.ascontiguousarray(inputs.T)).to(dtype)
+        self.y = torch.zeros(1, n_pad, dtype=dtype)
+        self.err = torch.zeros(1, n_pad, dtype=dtype)
+        self.mask = torch.zeros(1, n_pad, dtype=dtype)
+        self.mask[0, :n] = 1.0
+        self.neg_targets = torch.zeros(1, n_pad, dtype=dtype)
+        # delta[l]: dE/dz of layer l's units; the output layer's delta lives in self.err
+        self.delta = [torch.zeros(w, n_pad, dtype=dtype) for w in sizes[1:-1]] + [self.err]
+
+        shapes = [(sizes[l + 1], sizes[l] + 1) for l in range(n_layers)]
+        n_params = sum(r * c for r, c in shapes)
+        self.params = torch.zeros(n_params, dtype=dtype)
+        self.grads = torch.zeros(n_params, dtype=dtype)
+        self.w, self.g, self.partial = [], [], []
+        offset = 0
+        for r, c in shapes:
+            self.w.append(self.params[offset : offset + r * c].view(r, c))
+            self.g.append(self.grads[offset : offset + r * c].view(r, c))
+            self.partial.append(torch.zeros(chunks, r, c, dtype=dtype))
+            offset += r * c
+        self.p_np = self.params.numpy()
+        self.g_np = self.grads.numpy()
+
+        self.pre = [self.a[l + 1][: sizes[l + 1]] for l in range(n_layers - 1)] + [self.y]
+        self.chunked_a = [self._k_view(a) for a in self.a]
+        self.chunked_delta = [self._d_view(d) for d in self.delta]
+        self.w_back = [w[:, :-1].t() for w in self.w]  # W without bias column, transposed
+
+    def _k_view(self, a: torch.Tensor) -> torch.Tensor:
+        # (rows, n_pad) -> (chunks, n_pad / chunks, rows): chunk c's columns, transposed
+        return a.view(a.shape[0], self.chunks, -1).permute(1, 2, 0)
+
+    def _d_view(self, d: torch.Tensor) -> torch.Tensor:
+        # (rows, n_pad) -> (chunks, rows, n_pad / chunks)
+        return d.view(d.shape[0], self.chunks, -1).transpose(0, 1)
+
+    # --- the network --------------------------------------------------------------------
+    def _forward(self) -> None:
+        for l, act in enumerate(self.activations):
+            out = self.pre[l]
+            torch.mm(self.w[l], self.a[l], out=out)
+            if act == "sigmoid":
+                torch.sigmoid_(out)
+            elif act == "tanh":
+                torch.tanh_(out)
+        # err = (y - target) on real patterns, 0 on the padding
+        torch.addcmul(self.neg_targets, self.y, self.mask, out=self.err)
+
+    def _sum_squared_error(self) -> float:
+        e = self.err.view(-1)
+        return float(torch.dot(e, e))
+
+    def _backward(self) -> None:
+        for l in range(len(self.activations) - 1, -1, -1):
+            d, act = self.delta[l], self.activations[l]
+            if act == "sigmoid":
+                torch.ops.aten.sigmoid_backward.grad_input(d, self.pre[l], grad_input=d)
+            elif act == "tanh":
+                torch.ops.aten.tanh_backward.grad_input(d, self.pre[l], grad_input=d)
+            if self.chunks == 1:
+                torch.mm(d, self.a[l].t(), out=self.g[l])
+            else:
+                torch.bmm(self.chunked_delta[l], self.chunked_a[l], out=self.partial[l])
+                torch.sum(self.partial[l], 0, out=self.g[l])
+            if l > 0:
+                if d.shape[0] == 1:  # from the single output unit: an outer product
+                    torch.mul(self.w_back[l], d, out=self.delta[l - 1])
+                else:
+                    torch.mm(self.w_back[l], d, out=self.delta[l - 1])
+
+    # --- Rprop_training(P) ----------------------------------------------------------------
+    def train(
+        self,
+        layers: Sequence[tuple[np.ndarray, np.ndarray]],
+        targets: np.ndarray,
+        epochs: int,
+    ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
+        """Train from ``layers`` on ``targets`` (N,) for ``epochs`` full-batch Rprop epochs.
+
+        Returns the trained layers (float64) and the final mean squared error.
+        """
+        cfg = self.config
+        if targets.shape != (self.n,):
+            raise ValueError(f"targets must have shape ({self.n},), got {targets.shape}")
+        for view, (w, b) in zip(self.w, layers, strict=True):
+            view[:, :-1] = torch.from_numpy(np.asarray(w, dtype=self.np_dtype))
+            view[:, -1] = torch.from_numpy(np.asarray(b, dtype=self.np_dtype))
+        self.neg_targets[0, : self.n] = torch.from_numpy(-targets.astype(self.np_dtype))
+
+        # Rprop state restarts with every pattern set, as in Rprop_training(P) of fig. 3.
+        p, g = self.p_np, self.g_np
+        step = np.full_like(p, cfg.delta0)
+        g_prev = np.zeros_like(p)
+        dw_prev = np.zeros_like(p)
+        prod = np.empty_like(p)
+        variant = cfg.rprop
+        backtrack = variant in ("rprop+", "irprop+")
+        zero_after_change = variant != "rprop-"
+        err_prev = math.inf
+        for _ in range(epochs):
+            self._forward()
+            err = self._sum_squared_error() if variant == "irprop+" else 0.0
+            self._backward()
+            np.multiply(g, g_prev, out=prod)
+            up = prod > 0
+            down = prod < 0
+            step[up] *= cfg.eta_plus
+            step[down] *= cfg.eta_minus
+            np.clip(step, cfg.delta_min, cfg.delta_max, out=step)
+            if zero_after_change:
+                g[down] = 0.0  # no step now, and no sign comparison next epoch
+            if backtrack:
+                dw = -np.sign(g) * step
+                # Rprop+: always undo the last step after a sign change; iRprop+: only if
+                # the error rose.
+                if variant == "rprop+" or err > err_prev:
+                    dw[down] = -dw_prev[down]
+                p += dw
+                dw_prev = dw
+                err_prev = err
+            else:
+                p -= np.sign(g) * step
+            g_prev[:] = g
+        self._forward()
+        error = self._sum_squared_error() / self.n
+        trained = [
+            (w[:, :-1].numpy().astype(np.float64), w[:, -1].numpy().astype(np.float64))
+            for w in self.w
+        ]
+        return trained, error
+
+
+# --- input checks ---------------------------------------------------------------------------
+def _check_action_values(action_values: Any, t: Transitions) -> np.ndarray:
+    try:
+        av = np.array(action_values, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"action_values must be numeric: {exc}") from exc
+    if av.ndim == 1:
+        av = av[:, None]
+    if av.ndim != 2 or av.shape[0] == 0 or av.shape[1] == 0:
+        raise ValueError(
+            "action_values must have shape (n_actions,) or (n_actions, k) with n_actions >= 1, "
+            f"got shape {np.shape(action_values)}"
+        )
+    if not np.isfinite(av).all():
+        raise ValueError("action_values contain NaN or inf")
+    top = int(t.actions.max())
+    if top >= av.shape[0]:
+        row = int(np.flatnonzero(t.actions >= av.shape[0])[0])
+        raise ValueError(
+            f"action index {top} is out of range for {av.shape[0]} action values (first at "
+            f"transition row {row}); actions must be indices 0..{av.shape[0] - 1}"
+        )
+    return av
+
+
+def _check_costs(t: Transitions, config: NFQConfig) -> None:
+    if config.output_activation != "sigmoid":
+        return
+    scaled = t.costs * config.target_scale
+    bad = (scaled < 0) | (scaled > 1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"cost {t.costs[row]} at row {row} cannot be a target of the sigmoid output unit: "
+            f"costs * target_scale ({config.target_scale}) must lie in [0, 1] (costs found in "
+            f"[{t.costs.min()}, {t.costs.max()}]); rescale the costs, lower "
+            "config.target_scale or use output_activation='linear'"
+        )
+
+
+def _check_continuation(
+    q: QFunction, av: np.ndarray, t: Transitions, config: NFQConfig
+) -> None:
+    if not isinstance(q, QFunction):
+        raise TypeError(f"q must be a QFunction, got {type(q).__name__}")
+    if q.action_values.shape != av.shape or not np.array_equal(q.action_values, av):
+        raise ValueError(
+            "q was trained with different action values "
+            f"{q.action_values.tolist()} than given {av.tolist()}"
+        )
+    if q.state_dim != t.state_dim:
+        raise ValueError(f"q takes states of dim {q.state_dim}, transitions have {t.state_dim}")
+    if not config.reinit_each_iteration:
+        sizes = [q.layers[0][0].shape[1]] + [w.shape[0] for w, _ in q.layers]
+        wanted = [t.state_dim + av.shape[1], *config.hidden, 1]
+        acts = [config.activation] * len(config.hidden) + [config.output_activation]
+        if sizes != wanted or q.activations != acts:
+            raise ValueError(
+                f"cannot warm-start from q: it is a {sizes} {q.activations} network, config "
+                f"asks for {wanted} {acts} (set reinit_each_iteration=True to start afresh)"
+            )
+
+
+def _check_goal_states(goal_states: Any, t: Transitions, config: NFQConfig) -> np.ndarray | None:
+    if config.hint_to_goal == 0:
+        if goal_states is not None:
+            raise ValueError(
+                "goal_states given but config.hint_to_goal is 0; set hint_to_goal (a fraction "
+                "of the transition count, e.g. 0.1) to use them"
+            )
+        return None
+    if goal_states is None:
+        raise ValueError(
+            f"config.hint_to_goal={config.hint_to_goal} needs goal_states (M, state_dim)"
+        )
+    goals = np.asarray(goal_states, dtype=np.float64)
+    if goals.ndim != 2 or goals.shape[0] == 0 or goals.shape[1] != t.state_dim:
+        raise ValueError(
+            f"goal_states must have shape (M, {t.state_dim}) with M >= 1, got {goals.shape}"
+        )
+    if not np.isfinite(goals).all():
+        raise ValueError("goal_states contain NaN or inf")
+    return goals
+
+
+def _input_scaling(x: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    n = x.shape[1]
+    if kind == "none":
+        return np.zeros(n), np.ones(n)
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    scale = np.ones(n)
+    # A constant column (e.g. a single action in the data) is only centred.
+    varying = std > 1e-12 * np.maximum(1.0, np.abs(mean))
+    scale[varying] = 1.0 / std[varying]
+    return mean, scale
+
+
+class _Progress:
+    """A rich progress bar over NFQ iterations showing the last training error."""
+
+    def __init__(self, total: int) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self._bar = Progress(
+            TextColumn("NFQ"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[err]}"),
+            TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
+        )
+        self._task = self._bar.add_task("nfq", total=total, err="")
+        self._bar.start()
+
+    def advance(self, k: int, error: float) -> None:
+        self._bar.update(self._task, advance=1, err=f"train MSE {error:.3g}")
+
+    def close(self) -> None:
+        self._bar.stop()
