@@ -1,0 +1,31 @@
+"""The fixed-rate runtime: run any controller against any plant, record it, stop it safely."""
+
+from nfqdrive.runtime.loop import (
+    LIMIT,
+    OVERRUN,
+    REALIGNED,
+    WATCHDOG,
+    ZEROED,
+    LoopConfig,
+    LoopResult,
+    TimingReport,
+    run_loop,
+    schedule,
+)
+from nfqdrive.runtime.realtime import RealtimeState, enter_realtime, leave_realtime
+
+__all__ = [
+    "LIMIT",
+    "OVERRUN",
+    "REALIGNED",
+    "WATCHDOG",
+    "ZEROED",
+    "LoopConfig",
+    "LoopResult",
+    "RealtimeState",
+    "TimingReport",
+    "enter_realtime",
+    "leave_realtime",
+    "run_loop",
+    "schedule",
+]

@@ -1,0 +1,297 @@
+"""Tests for the fixed-rate runtime: pacing records, overrun policy, watchdog, limits, stops."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nfqdrive.plants import Reading
+from nfqdrive.runtime import (
+    LIMIT,
+    OVERRUN,
+    WATCHDOG,
+    ZEROED,
+    LoopConfig,
+    enter_realtime,
+    leave_realtime,
+    run_loop,
+    schedule,
+)
+
+PERIOD = 0.01
+
+
+class ScriptedPlant:
+    """Speed follows u (100 rad/s per unit), current = u; misbehaves on chosen steps."""
+
+    def __init__(self, n_motors: int = 1, *, sleep_on=(), sleep: float = 0.0, timeout_on=(),
+                 ramp: float = 0.0, nan_on=()) -> None:
+        self.n_motors = n_motors
+        self.cycle_time = PERIOD
+        self.sleep_on = set(sleep_on)
+        self.sleep = sleep
+        self.timeout_on = set(timeout_on)
+        self.nan_on = set(nan_on)
+        self.ramp = ramp
+        self.sent: list[np.ndarray] = []
+
+    def reset(self, *, seed=None) -> Reading:
+        return Reading(current=np.zeros(self.n_motors), speed=np.zeros(self.n_motors))
+
+    def step(self, u) -> Reading:
+        i = len(self.sent)
+        self.sent.append(np.array(u, dtype=float))
+        if i in self.sleep_on or "all" in self.sleep_on:
+            time.sleep(self.sleep)
+        if i in self.timeout_on or "all" in self.timeout_on:
+            raise TimeoutError("no reply")
+        speed = 100.0 * np.asarray(u, dtype=float) + self.ramp * i
+        if i in self.nan_on:
+            speed = np.full(self.n_motors, np.nan)
+        return Reading(current=np.asarray(u, dtype=float), speed=speed)
+
+
+class CountingController:
+    """Returns a new output every call (0.01 * calls), so a held output is recognisable."""
+
+    def __init__(self, *, slow_on=(), sleep: float = 0.0, fail_on=None) -> None:
+        self.calls = 0
+        self.resets: list[np.ndarray] = []
+        self.slow_on = set(slow_on)
+        self.sleep = sleep
+        self.fail_on = fail_on
+
+    def reset(self, u0: np.ndarray) -> None:
+        self.resets.append(np.array(u0))
+
+    def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
+        if self.calls == self.fail_on:
+            raise RuntimeError("controller bug")
+        if self.calls in self.slow_on:
+            time.sleep(self.sleep)
+        self.calls += 1
+        return np.full(reading.n_motors, 0.01 * self.calls)
+
+
+def fast(**kw) -> LoopConfig:
+    return LoopConfig(period=PERIOD, **kw)
+
+
+def test_runs_the_schedule_records_every_cycle_and_stops_at_zero():
+    plant = ScriptedPlant(n_motors=2)
+    ctl = CountingController()
+    targets = schedule([10.0, [20.0, -20.0]], hold_cycles=5, n_motors=2)
+    seen = []
+    result = run_loop(plant, ctl, targets, config=fast(),
+                      observer=lambda k, r, t, u, new, f: seen.append(k))
+    assert result.ok and result.stop_reason == "completed"
+    assert result.cycles == 10 and seen == list(range(10))
+    assert ctl.calls == 10 and len(ctl.resets) == 1 and not ctl.resets[0].any()
+    # absolute deadlines: exactly one period apart, whatever the work took
+    np.testing.assert_allclose(np.diff(result.deadline), PERIOD, rtol=0, atol=1e-9)
+    assert np.all(result.start >= result.deadline)
+    np.testing.assert_array_equal(result.target[5], [20.0, -20.0])
+    # the reading the controller saw at cycle k came back from step k-1
+    np.testing.assert_allclose(result.speed[1:], 100.0 * result.u[:-1])
+    assert len(plant.sent) == 11 and not plant.sent[-1].any()
+    report = result.timing()
+    assert report.cycles == 10 and np.isfinite(report.period_error_median)
+    assert "period error" in report.format()
+
+
+def test_plain_callable_policy_and_unpaced_mode():
+    plant = ScriptedPlant()
+    result = run_loop(plant, lambda reading, target: np.array([0.3]), 5.0, cycles=200,
+                      config=LoopConfig(paced=False))
+    assert result.ok and result.cycles == 200
+    assert result.period == 0.0 and result.timing().overruns == 0
+    np.testing.assert_allclose(result.u[:, 0], 0.3)
+    assert not plant.sent[-1].any()
+
+
+def test_late_cycles_hold_the_last_output_and_are_counted():
+    slow = {3, 9, 15}
+    plant = ScriptedPlant()
+    ctl = CountingController(slow_on=slow, sleep=1.6 * PERIOD)
+    result = run_loop(plant, ctl, 0.0, cycles=25,
+                      config=fast(max_consecutive_overruns=1000))
+    assert result.stop_reason == "completed" and result.stop_sent
+    over = (result.flags & OVERRUN) != 0
+    # each slow call makes the next cycle late (or, on a very loaded machine, skips slots)
+    assert over.sum() + result.missed_slots >= len(slow)
+    # held cycles resend the previous output and never consult the controller
+    idx = np.flatnonzero(over)
+    assert np.all(idx > 0)
+    np.testing.assert_array_equal(result.u[idx], result.u[idx - 1])
+    assert ctl.calls == result.cycles - over.sum()
+    assert result.timing().overruns == over.sum()
+
+
+def test_persistent_overruns_abort_the_run_with_output_zero():
+    plant = ScriptedPlant(sleep_on={"all"}, sleep=2.5 * PERIOD)
+    result = run_loop(plant, CountingController(), 0.0, cycles=200,
+                      config=fast(max_consecutive_overruns=3, watchdog_timeout=1.0))
+    assert result.stop_reason == "overruns" and not result.ok
+    assert result.cycles < 200
+    assert not plant.sent[-1].any()
+
+
+def test_watchdog_zeroes_the_output_after_a_timeout_then_resumes():
+    plant = ScriptedPlant(timeout_on={4})
+    ctl = CountingController()
+    result = run_loop(plant, ctl, 0.0, cycles=10, config=fast())
+    assert result.stop_reason == "completed"
+    assert result.flags[4] & WATCHDOG
+    assert result.flags[5] & ZEROED and not result.u[5].any()
+    assert np.isnan(result.speed[5]).all()  # no valid reading was seen at cycle 5
+    # restarted from the zero output: the controller was reset with zeros at the trip
+    assert len(ctl.resets) == 2 and not ctl.resets[1].any()
+    assert result.u[6, 0] > 0 and not result.flags[6] & (WATCHDOG | ZEROED)
+
+
+@pytest.mark.parametrize("kind", ["slow", "nan"])
+def test_slow_or_invalid_readings_trip_the_watchdog(kind):
+    if kind == "slow":
+        plant = ScriptedPlant(sleep_on={2}, sleep=0.05)
+        config = fast(watchdog_timeout=0.02, max_consecutive_overruns=1000)
+    else:
+        plant = ScriptedPlant(nan_on={2})
+        config = fast()
+    result = run_loop(plant, CountingController(), 0.0, cycles=6, config=config)
+    assert result.stop_reason == "completed"
+    assert result.flags[2] & WATCHDOG
+    assert not result.u[3].any() and result.flags[3] & ZEROED
+
+
+def test_repeated_timeouts_abort_with_output_zero():
+    plant = ScriptedPlant(timeout_on={"all"})
+    result = run_loop(plant, CountingController(), 0.0, cycles=100,
+                      config=fast(max_consecutive_watchdog=4))
+    assert result.stop_reason == "watchdog"
+    assert result.cycles == 4 and result.count(WATCHDOG) == 4
+    assert not plant.sent[-1].any()
+
+
+@pytest.mark.parametrize(("limit", "value"), [("speed_limit", 150.0), ("current_limit", 0.05)])
+def test_limits_stop_the_run(limit, value):
+    plant = ScriptedPlant(ramp=20.0)  # speed 100 u + 20 k, current u = 0.01 k
+    result = run_loop(plant, CountingController(), 0.0, cycles=100,
+                      config=fast(**{limit: value}))
+    assert result.stop_reason == "limit" and not result.ok
+    assert result.flags[-1] & LIMIT and result.cycles < 100
+    assert result.stop_sent and not plant.sent[-1].any()
+
+
+def test_errors_end_the_run_safely_and_are_reported():
+    plant = ScriptedPlant()
+    result = run_loop(plant, CountingController(fail_on=3), 0.0, cycles=10, config=fast())
+    assert result.stop_reason == "controller error"
+    assert isinstance(result.error, RuntimeError) and result.cycles == 3
+    assert not plant.sent[-1].any()
+
+    result = run_loop(ScriptedPlant(), lambda r, t: np.array([np.nan]), 0.0, cycles=5,
+                      config=fast())
+    assert result.stop_reason == "controller error" and isinstance(result.error, ValueError)
+
+    def bad_observer(*args):
+        raise KeyError("observer bug")
+
+    plant = ScriptedPlant()
+    result = run_loop(plant, CountingController(), 0.0, cycles=5, config=fast(),
+                      observer=bad_observer)
+    assert result.stop_reason == "observer error" and result.cycles == 1
+    assert not plant.sent[-1].any()
+
+
+def test_stop_failure_is_reported_not_raised():
+    class Vanishing(ScriptedPlant):
+        def step(self, u):
+            raise OSError("device vanished")
+
+    result = run_loop(Vanishing(), CountingController(), 0.0, cycles=5, config=fast())
+    assert result.stop_reason == "plant error" and not result.stop_sent
+    assert "vanished" in result.stop_error
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="period"):
+        LoopConfig(period=0.0)
+    with pytest.raises(ValueError, match="max_consecutive_overruns"):
+        LoopConfig(max_consecutive_overruns=0)
+    with pytest.raises(ValueError, match="shape"):
+        run_loop(ScriptedPlant(n_motors=2), CountingController(), np.zeros((5, 3)))
+
+
+def test_realtime_never_fails(monkeypatch):
+    state = enter_realtime(priority=10, lock_memory=False)
+    try:
+        assert state.messages
+    finally:
+        leave_realtime(state)
+    assert os.sched_getscheduler(0) == state.previous_policy
+
+    def refuse(*args):
+        raise PermissionError("not allowed")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    state = enter_realtime(priority=10, lock_memory=False)
+    assert not state.scheduler and "not permitted" in state.summary
+    leave_realtime(state)
+    result = run_loop(ScriptedPlant(), CountingController(), 0.0, cycles=3,
+                      config=fast(realtime=True, lock_memory=False))
+    assert result.ok and "not permitted" in result.realtime
+
+
+LOOP_SCRIPT = textwrap.dedent(
+    """
+    import sys, numpy as np
+    from nfqdrive.plants import Reading
+    from nfqdrive.runtime import LoopConfig, run_loop
+
+    class FilePlant:
+        n_motors = 1
+        cycle_time = 0.01
+        def __init__(self, path):
+            self.f = open(path, "w", buffering=1)
+        def reset(self, *, seed=None):
+            return Reading(current=[0.0], speed=[0.0])
+        def step(self, u):
+            self.f.write(f"{float(u[0])}\\n")
+            return Reading(current=[0.0], speed=[50.0 * float(u[0])])
+
+    result = run_loop(FilePlant(sys.argv[1]), lambda r, t: np.array([0.5]), 0.0,
+                      cycles=1_000_000, config=LoopConfig(realtime=True))
+    print(result.stop_reason, result.stop_sent, flush=True)
+    """
+)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_cleanly_with_last_command_zero(tmp_path: Path, sig):
+    log = tmp_path / "commands.txt"
+    proc = subprocess.Popen([sys.executable, "-c", LOOP_SCRIPT, str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if log.exists() and log.read_text().count("\n") >= 5:
+                break
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert out.split() == ["signal", sig.name, "True"]
+    lines = log.read_text().split()
+    assert float(lines[-2]) == 0.5 and float(lines[-1]) == 0.0
