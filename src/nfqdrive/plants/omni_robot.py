@@ -17,13 +17,15 @@ from nfqdrive.plants.physics import amplifier_duty, mean_armature_current
 from nfqdrive.plants.protocol import Reading, check_amplifier_input
 
 # The contact solver stops when no constraint velocity changes by more than this in a sweep,
-# m/s or rad/s; far below the encoder's resolution (~0.05 rad/s per cycle).
+# m/s or rad/s; far below the encoder's resolution (0.02 rad/s per cycle).
 _SOLVER_TOLERANCE = 1e-8
-# Sweeps of the contact solver per projection. Moving wheels converge in 2-3 sweeps; a robot at
-# rest (every constraint sticking, coupled through the body) needs ~15.
+# Cap on the corrector's sweeps. A moving robot converges in ~3 sweeps; only the moments when
+# wheels stop and stick (speeds ~1e-5, everything coupled through the body) reach the cap.
 _SOLVER_SWEEPS = 40
-# The predictor of Heun's method only sets where the second force evaluation happens: starting
-# from the last sub-step's impulses, two sweeps put it within O(dt^2) of the exact projection.
+# The predictor of Heun's method only sets where the second force evaluation happens: two
+# sweeps from the last sub-step's impulses change trajectories by < 1e-5 rad/s against a
+# converged predictor. One sweep would save ~10 % of the run time, but its Gauss-Seidel order
+# (wheel 1 first) then breaks the robot's mirror symmetry at the 1e-6 level.
 _PREDICTOR_SWEEPS = 2
 
 
@@ -269,7 +271,10 @@ def _box2(w1, w2, a11, a12, a22, x1, x2, lo1, hi1, lo2, hi2):
     if lo1 <= y1 <= hi1 and lo2 <= y2 <= hi2:
         return y1, y2
     best1, best2, best_violation = x1, x2, math.inf
-    for k in range(4):
+    # A moving wheel has its friction at the bound on the side it was last step: try that first.
+    first = 3 if x2 > 0.0 else 2
+    for n in range(4):
+        k = first if n == 0 else (5 - first if n == 1 else n - 2)
         if k < 2:
             b1 = lo1 if k == 0 else hi1
             b2 = min(max(x2 - (w2 + a12 * (b1 - x1)) / a22, lo2), hi2)
@@ -371,20 +376,24 @@ def _motor_currents(duty, on_decay, q, supply, c, out):
 
 
 # Layout of the kernel's state vector: velocities q = (w1, w2, w3, vx, vy, wz), wheel angles,
-# world pose (x, y, heading), contact impulses (warm start), battery current, bridge voltage.
-_Q, _ANGLE, _POSE, _LAM, _BATTERY, _SUPPLY, _STATE_SIZE = 0, 6, 9, 12, 21, 22, 23
-# Layout of its output vector: cycle-mean armature currents, encoder speeds, last sub-step's
-# floor force along each rolling direction (N), slip time per wheel (s), mean solver sweeps.
+# world pose (x, y, heading), contact impulses (warm start), battery current, bridge voltage,
+# slip time per wheel since reset.
+_Q, _ANGLE, _POSE, _LAM, _BATTERY, _SUPPLY, _SLIP_TOTAL, _STATE_SIZE = (
+    0, 6, 9, 12, 21, 22, 23, 26)
+# Layout of its output vector: cycle-mean armature currents and encoder speeds (with sensor
+# noise), last sub-step's floor force along each rolling direction (N), slip time per wheel
+# during the cycle (s), mean solver sweeps.
 _CURRENT, _SPEED, _FORCE, _SLIP, _SWEEPS, _OUT_SIZE = 0, 3, 6, 9, 12, 13
 
 
 @numba.njit(cache=True)
-def _robot_cycle(u, state, geometry, constants, out):
+def _robot_cycle(u, state, geometry, constants, noise, out):
     """Advance the robot by one control cycle in place; write the cycle's outputs to ``out``.
 
     ``geometry`` (3, 8) holds per wheel the rolling row H_i, the lateral row and the phases of
     roller ripple and wobble; ``constants`` the fields of :class:`_Constants` as floats (a tuple
-    of floats crosses into compiled code ~10x faster than a named tuple).
+    of floats crosses into compiled code ~10x faster than a named tuple); ``noise`` (6) the
+    sensor noise to add to the three speeds and three currents.
     """
     c = _Constants(*constants)
     q = state[_Q:_Q + 6]
@@ -466,6 +475,7 @@ def _robot_cycle(u, state, geometry, constants, out):
             i_batt += duty[i] * i_mean
             if lim_trac > 0.0 and abs(lam[i]) >= lim_trac * (1.0 - 1e-9):
                 out[_SLIP + i] += dt
+                state[_SLIP_TOTAL + i] += dt
         for k in range(6):
             q[k] = qp[k]
     state[_BATTERY] = i_batt
@@ -478,6 +488,8 @@ def _robot_cycle(u, state, geometry, constants, out):
             out[_SPEED + i] = (counts - counts_before[i]) / c.counts_per_rad / cycle
         else:
             out[_SPEED + i] = (angle[i] - counts_before[i]) / cycle
+        out[_SPEED + i] += noise[i]
+        out[_CURRENT + i] += noise[3 + i]
     out[_SWEEPS] = sweeps / substeps
 
 
@@ -595,6 +607,8 @@ class OmniRobot:
         self._kernel_constants = tuple(float(v) for v in self._constants)
         self._mass_diag = np.array([mp.drive_inertia] * 3 + [p.mass, p.mass, p.yaw_inertia])
         self._noise_std = np.array([mp.speed_noise] * 3 + [mp.current_noise] * 3)
+        self._noisy = bool(mp.speed_noise or mp.current_noise)
+        self._no_noise = np.zeros(6)
         self.clipped_inputs = 0
         """Number of amplifier input values clipped to [-1, 1] since construction."""
         self._rng = np.random.default_rng()
@@ -620,8 +634,6 @@ class OmniRobot:
         )
         self.time = 0.0
         """Simulated time since reset, s."""
-        self.slip_time = np.zeros(3)
-        """Time each wheel has slipped on the floor since reset, s."""
 
     # ------------------------------------------------------------------ protocol
     def reset(
@@ -652,25 +664,35 @@ class OmniRobot:
         self._init_state(twist_arr, u_arr)
         # One sub-step on a copy gives the current the held input draws in this state.
         probe = np.zeros(_OUT_SIZE)
-        constants = self._constants._replace(substeps=1.0, dt=self._constants.dt)
-        _robot_cycle(u_arr, self._state.copy(), self._geometry,
-                     tuple(float(v) for v in constants), probe)
+        constants = tuple(float(v) for v in self._constants._replace(substeps=1.0))
+        _robot_cycle(u_arr, self._state.copy(), self._geometry, constants, self._no_noise,
+                     probe)
+        self._out[_SPEED:_SPEED + 3] = self.true_speed
         self._out[_CURRENT:_CURRENT + 3] = probe[_CURRENT:_CURRENT + 3]
-        return self._reading(self.true_speed, probe[_CURRENT:_CURRENT + 3])
+        if self._noisy:
+            self._out[:6] += self._noise_std * self._rng.standard_normal(6)
+        return Reading(current=self._out[_CURRENT:_CURRENT + 3],
+                       speed=self._out[_SPEED:_SPEED + 3])
 
     def step(self, u: np.ndarray | Sequence[float]) -> Reading:
         """Hold amplifier input ``u`` (normalised, shape ``(3,)``) for one cycle."""
         arr = check_amplifier_input(u, 3)
-        if not ((arr >= -1.0) & (arr <= 1.0)).all():
-            self.clipped_inputs += int(((arr < -1.0) | (arr > 1.0)).sum())
+        # Plain floats: NumPy reductions on three numbers cost microseconds, a quarter of a step.
+        values = arr.tolist()
+        if min(values) < -1.0 or max(values) > 1.0:
+            self.clipped_inputs += sum(1 for v in values if not -1.0 <= v <= 1.0)
             arr = np.clip(arr, -1.0, 1.0)
         if self._queue:
             self._queue.append(arr)
             arr = self._queue.popleft()
-        _robot_cycle(arr, self._state, self._geometry, self._kernel_constants, self._out)
-        self.slip_time += self._out[_SLIP:_SLIP + 3]
+        noise = (self._noise_std * self._rng.standard_normal(6) if self._noisy
+                 else self._no_noise)
+        # A fresh output buffer per cycle, so the Reading can view it without copies.
+        out = np.empty(_OUT_SIZE)
+        _robot_cycle(arr, self._state, self._geometry, self._kernel_constants, noise, out)
+        self._out = out
         self.time += self.cycle_time
-        return self._reading(self._out[_SPEED:_SPEED + 3], self._out[_CURRENT:_CURRENT + 3])
+        return Reading(current=out[_CURRENT:_CURRENT + 3], speed=out[_SPEED:_SPEED + 3])
 
     # ------------------------------------------------------------------ truth
     @property
@@ -710,17 +732,16 @@ class OmniRobot:
         return self._out[_SLIP:_SLIP + 3] > 0.0
 
     @property
+    def slip_time(self) -> np.ndarray:
+        """Time each wheel has slipped on the floor since reset, s (shape (3,))."""
+        return self._state[_SLIP_TOTAL:_SLIP_TOTAL + 3].copy()
+
+    @property
     def solver_sweeps(self) -> float:
         """Mean contact-solver sweeps of the corrector per sub-step in the last cycle (a
         diagnostic of the solver's effort)."""
         return float(self._out[_SWEEPS])
 
-    # ------------------------------------------------------------------ helpers
-    def _reading(self, speed: np.ndarray, current: np.ndarray) -> Reading:
-        values = np.concatenate([speed, current])
-        if self._noise_std.any():
-            values += self._noise_std * self._rng.standard_normal(6)
-        return Reading(current=values[3:], speed=values[:3])
 
 
 def _quiet(params: RobotParams) -> RobotParams:
