@@ -663,10 +663,11 @@ class OmniRobot:
         )
         self._init_state(twist_arr, u_arr)
         # One sub-step on a copy gives the current the held input draws in this state.
-        probe = np.zeros(_OUT_SIZE)
+        probe, probe_state = np.zeros(_OUT_SIZE), self._state.copy()
         constants = tuple(float(v) for v in self._constants._replace(substeps=1.0))
-        _robot_cycle(u_arr, self._state.copy(), self._geometry, constants, self._no_noise,
-                     probe)
+        _robot_cycle(u_arr, probe_state, self._geometry, constants, self._no_noise, probe)
+        # ... and the battery its bridges load, so the first cycle starts with that sag.
+        self._state[_BATTERY:_SUPPLY + 1] = probe_state[_BATTERY:_SUPPLY + 1]
         self._out[_SPEED:_SPEED + 3] = self.true_speed
         self._out[_CURRENT:_CURRENT + 3] = probe[_CURRENT:_CURRENT + 3]
         if self._noisy:
