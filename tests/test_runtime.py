@@ -295,3 +295,155 @@ def test_signal_stops_cleanly_with_last_command_zero(tmp_path: Path, sig):
     assert out.split() == ["signal", sig.name, "True"]
     lines = log.read_text().split()
     assert float(lines[-2]) == 0.5 and float(lines[-1]) == 0.0
+
+
+# ----------------------------------------------------------------------------- commands
+@pytest.fixture(scope="module")
+def cli():
+    import typer
+    from typer.testing import CliRunner
+
+    from nfqdrive.runtime.commands import register
+
+    app = typer.Typer(add_completion=False)
+    register(app)
+    runner = CliRunner()
+
+    def invoke(*args: str):
+        return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+    return invoke
+
+
+@pytest.mark.parametrize(("command", "words"), [
+    ("sim-board", ["--motors", "--load", "--seed", "default", " s "]),
+    ("collect", ["--episodes", "--cycles", "rad/s", "default", "--plant"]),
+    ("train", ["--iterations", "--epochs", "default"]),
+    ("run", ["--targets", "rad/s", "--cycles", "default", "--realtime"]),
+])
+def test_every_command_has_help_with_units_and_defaults(cli, command, words):
+    result = cli(command, "--help")
+    assert result.exit_code == 0
+    text = " ".join(result.output.split())
+    for word in words:
+        assert word.strip() in text, word
+
+
+def start_board(*args: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "nfqdrive.runtime.commands", "sim-board", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    path = proc.stdout.readline().strip()
+    assert path.startswith("/dev/"), proc.stderr.read()
+    return proc, path
+
+
+def last_command(trace: Path) -> str:
+    return trace.read_text().splitlines()[-1].split(" ", 1)[1]
+
+
+def test_collect_train_run_end_to_end_over_the_serial_sim_board(cli, tmp_path: Path):
+    from nfqdrive.data import read_log
+
+    trace = tmp_path / "trace.txt"
+    proc, path = start_board("--motors", "2", "--load", "floor", "--trace", str(trace))
+    try:
+        log = tmp_path / "log.parquet"
+        result = cli("collect", "--plant", f"serial:{path}", "--episodes", 3, "--cycles", 20,
+                     "--out", log, "--timeout", 0.5, "--no-realtime", "--seed", 1)
+        assert result.exit_code == 0, result.output
+        assert "runtime report: completed" in result.output
+        assert last_command(trace) == "STOP"
+        loaded = read_log(log)
+        skipped = int(result.output.split("transitions (")[1].split()[0])
+        assert len(loaded) == 2 * (60 - skipped) and len(loaded) >= 60
+        assert loaded.metadata["plant"] == "SerialPlant"
+        assert set(loaded.column("motor")) == {0, 1}
+        assert sorted(set(loaded.column("episode"))) == [0, 1, 2]
+
+        controller = tmp_path / "ctl.npz"
+        result = cli("train", log, "--out", controller, "--iterations", 2, "--epochs", 10,
+                     "--quiet")
+        assert result.exit_code == 0, result.output
+        assert controller.exists()
+
+        record = tmp_path / "run.npz"
+        result = cli("run", controller, "--plant", f"serial:{path}", "--targets", "30,-30",
+                     "--hold", 15, "--timeout", 0.5, "--record", record)
+        assert result.exit_code == 0, result.output
+        assert "period error" in result.output and "final command 0 sent" in result.output
+        assert last_command(trace) == "STOP"
+        with np.load(record) as z:
+            assert z["u"].shape == (30, 2) and z["target"][0, 0] == 30.0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_command_errors_exit_nonzero_with_a_message(cli, tmp_path: Path):
+    result = cli("collect", "--plant", "usb", "--out", tmp_path / "x.parquet")
+    assert result.exit_code == 2 and "serial:PORT" in result.output
+    result = cli("train", tmp_path / "missing.parquet", "--out", tmp_path / "c.npz")
+    assert result.exit_code == 2
+    (tmp_path / "junk.npz").write_bytes(b"not a controller")
+    result = cli("run", tmp_path / "junk.npz", "--cycles", 3)
+    assert result.exit_code == 2
+    result = cli("collect", "--plant", "serial:/dev/does-not-exist", "--out",
+                 tmp_path / "y.parquet")
+    assert result.exit_code == 2
+
+
+def collect_process(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "nfqdrive.runtime.commands", "collect", *map(str, args)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_collect_killed_mid_run_keeps_all_but_the_last_second(cli, tmp_path: Path):
+    from nfqdrive.data import read_log
+
+    log = tmp_path / "log.parquet"
+    proc = collect_process("--plant", "sim", "--episodes", 100, "--cycles", 50, "--out",
+                           str(log), "--load", "floor", "--no-realtime")
+    printed = 0
+    try:
+        while printed < 60:  # ~2 s of collection at 33 ms
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read()
+            if line.startswith("collect: cycle "):
+                printed = int(line.split()[2].split("/")[0])
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    loaded = read_log(log)  # readable although the writer died mid-run
+    one_second = int(np.ceil(1.0 / 0.033))
+    assert printed - one_second <= len(loaded) < 5000
+    np.testing.assert_array_equal(loaded.column("step")[:50], np.arange(50))
+    result = cli("train", log, "--out", tmp_path / "ctl.npz", "--iterations", 1, "--epochs",
+                 5, "--quiet")
+    assert result.exit_code == 0, result.output
+
+
+def test_collect_stopped_by_sigterm_sends_zero_and_keeps_everything(tmp_path: Path):
+    from nfqdrive.data import read_log
+
+    trace = tmp_path / "trace.txt"
+    board, path = start_board("--trace", str(trace))
+    log = tmp_path / "log.parquet"
+    proc = collect_process("--plant", f"serial:{path}", "--episodes", 100, "--out", str(log),
+                           "--timeout", "0.5")
+    try:
+        for _ in range(2):
+            assert proc.stdout.readline().startswith("collect: cycle")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert "signal SIGTERM" in out and last_command(trace) == "STOP"
+        logged = int(out.split("logged ")[-1].split()[0])
+        assert len(read_log(log)) == logged > 0
+    finally:
+        for p in (proc, board):
+            if p.poll() is None:
+                p.kill()

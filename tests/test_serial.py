@@ -354,3 +354,133 @@ def test_vanished_device_ends_the_loop_with_a_report_not_a_crash():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# ----------------------------------------------------------------------------- firmware sketch
+ARDUINO_SHIM = r"""
+// Host shim: runs an Arduino sketch as a process whose Serial is a pseudo-terminal.
+#pragma once
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <fcntl.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+#define PI 3.14159265358979f
+#define HIGH 1
+#define LOW 0
+#define OUTPUT 1
+#define INPUT_PULLUP 2
+#define RISING 3
+#define A0 14
+#define digitalPinToInterrupt(p) (p)
+static int shim_fd = -1;
+static int shim_pwm[64];
+inline void noInterrupts() {}
+inline void interrupts() {}
+inline void pinMode(int, int) {}
+inline void digitalWrite(int, int) {}
+inline int digitalRead(int) { return 0; }
+inline int analogRead(int) { return 512; }
+inline void analogWrite(int pin, int v) {
+  if (shim_pwm[pin] != v) { shim_pwm[pin] = v; fprintf(stderr, "pwm %d %d\n", pin, v); }
+}
+inline void attachInterrupt(int, void (*)(), int) {}
+inline uint32_t micros() {
+  timespec t; clock_gettime(CLOCK_MONOTONIC, &t);
+  return (uint32_t)(t.tv_sec * 1000000ull + t.tv_nsec / 1000);
+}
+inline uint32_t millis() { return micros() / 1000; }
+struct ShimSerial {
+  int peeked = -1;
+  void begin(long) {}
+  int available() {
+    if (peeked >= 0) return 1;
+    unsigned char c;
+    if (::read(shim_fd, &c, 1) == 1) { peeked = c; return 1; }
+    return 0;
+  }
+  int read() { int c = peeked; peeked = -1; return c; }
+  size_t write(char c) { return ::write(shim_fd, &c, 1); }
+  size_t write(const char *s) { return ::write(shim_fd, s, strlen(s)); }
+};
+static ShimSerial Serial;
+void setup();
+void loop();
+int main() {
+  shim_fd = posix_openpt(O_RDWR | O_NOCTTY);
+  grantpt(shim_fd); unlockpt(shim_fd);
+  const char *path = ptsname(shim_fd);
+  int slave = open(path, O_RDWR | O_NOCTTY);
+  termios tio; tcgetattr(slave, &tio); cfmakeraw(&tio); tcsetattr(slave, TCSANOW, &tio);
+  fcntl(shim_fd, F_SETFL, O_NONBLOCK);
+  printf("%s\n", path); fflush(stdout);
+  setup();
+  for (;;) { loop(); usleep(100); }
+}
+"""
+
+
+def raw_exchange(path: str, frame: bytes) -> list[str]:
+    import select
+    import tty
+
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        tty.setraw(fd)
+        os.write(fd, frame)
+        buf = b""
+        deadline = time.monotonic() + 5
+        while b"\n" not in buf and time.monotonic() < deadline:
+            if select.select([fd], [], [], 0.1)[0]:
+                buf += os.read(fd, 256)
+        return decode(buf.split(b"\n")[0])
+    finally:
+        os.close(fd)
+
+
+def test_the_example_firmware_sketch_speaks_the_protocol(tmp_path):
+    """docs/firmware-sketch.ino compiled for the host (Arduino API shimmed, Serial = a pty)
+    must satisfy SerialPlant and answer errors as documented."""
+    import shutil
+    from pathlib import Path
+
+    cxx = shutil.which("g++") or shutil.which("c++")
+    if cxx is None:
+        pytest.skip("no C++ compiler to build the firmware sketch for the host")
+    sketch = Path(__file__).resolve().parents[1] / "docs" / "firmware-sketch.ino"
+    (tmp_path / "Arduino.h").write_text(ARDUINO_SHIM)
+    exe = tmp_path / "board"
+    subprocess.run([cxx, "-std=c++17", "-O1", "-Wall", "-Werror", f"-I{tmp_path}", "-x", "c++",
+                    str(sketch), "-o", str(exe)], check=True, capture_output=True, timeout=120)
+    proc = subprocess.Popen([str(exe)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        path = proc.stdout.readline().strip()
+        with SerialPlant(path, timeout=T) as plant:
+            assert plant.n_motors == 1 and plant.board.name == "arduino-nfq1"
+            assert plant.board.watchdog == pytest.approx(0.1)
+            reading = plant.reset()
+            assert reading.speed[0] == 0.0 and reading.current[0] == 0.0
+            plant.step([0.5])
+            time.sleep(0.3)  # silent host: the board's watchdog must zero the output
+            plant.step([0.2])
+            assert plant.counters.board_watchdog == 1
+            assert not plant.counters.problems().keys() - {"board_watchdog"}
+        assert raw_exchange(path, encode("SET", 9, 1, 2))[:3] == ["ERR", "9", str(ERR_CHANNELS)]
+        assert raw_exchange(path, encode("SET", 9, 20000))[:3] == ["ERR", "9", str(ERR_RANGE)]
+        assert raw_exchange(path, encode("FLY", 9))[:3] == ["ERR", "9", str(ERR_UNKNOWN)]
+        assert raw_exchange(path, encode("SET", 9, 0)[:-3] + b"00\n")[:3] == [
+            "ERR", "-1", str(ERR_CHECKSUM)]
+        nfq2 = b"NFQ2,HELLO,9"
+        assert raw_exchange(path, b"$%s*%02X\n" % (nfq2, checksum(nfq2)))[:3] == [
+            "ERR", "-1", str(ERR_VERSION)]
+        assert raw_exchange(path, b"junk$" + encode("STOP", 9)) == ["OK", "9"]
+    finally:
+        proc.kill()
+        err = proc.communicate(timeout=10)[1]
+    # PWM of 0.5 (127/255), zeroed by the watchdog, 0.2 (51), zeroed by close()'s STOP
+    assert err.split("\n")[:4] == ["pwm 9 127", "pwm 9 0", "pwm 9 51", "pwm 9 0"]

@@ -233,6 +233,10 @@ def sim_board(
     = 0,
     garble_every: Annotated[int, typer.Option("--garble-every", min=0, help="Fault "
                                               "injection: truncate every N-th RD.")] = 0,
+    realtime: Annotated[bool, typer.Option(
+        "--realtime/--no-realtime", help="Serve at SCHED_FIFO priority, as a microcontroller "
+        "would answer: replies then measure the host and the link, not this process's "
+        "scheduling (never fails if refused).")] = False,
 ) -> None:
     """Serve a simulated NFQ1 motor board on a pseudo-terminal.
 
@@ -240,8 +244,13 @@ def sim_board(
     Ctrl-C. Each SET advances the simulated DC motors by one cycle (lock-step, reproducible
     from --seed). Connect with --plant serial:PATH."""
     from nfqdrive.plants.sim_board import BoardFaults, serve
+    from nfqdrive.runtime.realtime import enter_realtime
 
     loads = _loads(load, motors)
+    if realtime:
+        # one priority below the loop's default, so a board on the same core never starves it
+        typer.echo(f"sim-board: {enter_realtime(priority=40, lock_memory=False).summary}",
+                   err=True)
     faults = BoardFaults(drop_every=drop_every, corrupt_every=corrupt_every,
                          garble_every=garble_every)
     trace_file = open(trace, "a", buffering=1) if trace is not None else None
