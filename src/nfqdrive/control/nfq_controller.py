@@ -1,0 +1,172 @@
+"""The integrating-output NFQ speed controller (paper fig. 2): the network picks dU, U sums it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nfqdrive.control.base import as_motor_vector
+from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
+from nfqdrive.nfq.qfunction import QFunction
+from nfqdrive.plants.protocol import Reading
+
+#: ``QFunction.metadata`` key under which a controller file stores its task.
+CONTROLLER_KEY = "controller"
+CONTROLLER_KIND = "nfq-integrating-speed"
+CONTROLLER_VERSION = 1
+
+#: Nominal magnitudes of (I [A], U, E [rad/s], w [rad/s], dU) for a network that has not seen
+#: data yet: they put an untrained network's inputs in the same range as a trained one's.
+NOMINAL_INPUT_SCALE = np.array([5.0, 0.5, 50.0, 50.0, 0.15])
+
+
+class NFQController:
+    """Speed controller for ``n`` motors sharing one Q-network (as on the robot).
+
+    Each cycle: state s = (I, U, E, w) per motor, action a = argmin_b Q(s, b) (with
+    probability ``epsilon`` a uniformly random action instead), U <- clip(U + dU[a]).
+    The returned u is U. Construct, ``reset(u0)``, then call once per cycle.
+
+    Args:
+        q: The Q-function over the task's 4-D state and its action values.
+        task: The speed task (action set, band, U limits) the Q-function was learned for.
+        epsilon: Exploration probability per decision and motor, in [0, 1].
+        rng: Generator for exploration (required when epsilon > 0).
+
+    Attributes:
+        last_states: States (n, 4) seen at the last call.
+        last_actions: Action indices (n,) chosen at the last call.
+    """
+
+    def __init__(
+        self,
+        q: QFunction,
+        task: SpeedTask | SpeedTaskConfig | None = None,
+        *,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        self.task = task if isinstance(task, SpeedTask) else SpeedTask(task)
+        if q.state_dim != 4:
+            raise ValueError(f"the Q-function takes {q.state_dim}-D states; the task needs 4")
+        if not np.allclose(q.action_values[:, 0], self.task.action_values):
+            raise ValueError(
+                f"Q-function action values {q.action_values[:, 0].tolist()} differ from the "
+                f"task's {self.task.action_values.tolist()}"
+            )
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        if epsilon > 0.0 and rng is None:
+            raise ValueError("exploration (epsilon > 0) needs a seeded rng")
+        self.q = q
+        self.epsilon = float(epsilon)
+        self.rng = rng
+        self.u = np.zeros(0)
+        self.last_states = np.zeros((0, 4))
+        self.last_actions = np.zeros(0, dtype=np.int64)
+
+    def reset(self, u0: np.ndarray) -> None:
+        """Start with integrated output U = u0 (normalised) for ``len(u0)`` motors."""
+        u0 = np.atleast_1d(np.asarray(u0, dtype=float))
+        self.u = np.clip(as_motor_vector(u0, u0.size, "u0"), self.task.config.u_min,
+                         self.task.config.u_max)
+
+    def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
+        """The next amplifier input u per motor (normalised) from the reading and targets."""
+        n = self.u.size
+        if reading.n_motors != n:
+            raise ValueError(f"reading has {reading.n_motors} motors, controller was reset "
+                             f"for {n}")
+        target = as_motor_vector(target, n, "target")
+        states = self.task.state(reading, self.u, target)
+        actions = self.q.greedy(states)
+        if self.epsilon > 0.0:
+            explore = self.rng.random(n) < self.epsilon
+            if explore.any():
+                actions = actions.copy()
+                actions[explore] = self.rng.integers(self.task.n_actions, size=int(explore.sum()))
+        self.last_states = states
+        self.last_actions = actions
+        self.u = self.task.integrate(self.u, actions)
+        return self.u.copy()
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the controller (Q-function, scaling, task) to one ``.npz`` file."""
+        self.q.metadata[CONTROLLER_KEY] = {
+            "kind": CONTROLLER_KIND,
+            "version": CONTROLLER_VERSION,
+            "task": self.task.config.to_dict(),
+        }
+        self.q.save(path)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], **kwargs) -> NFQController:
+        """Read a file written by :meth:`save` (NumPy only; no PyTorch needed)."""
+        q = QFunction.load(path)
+        info = q.metadata.get(CONTROLLER_KEY)
+        if not isinstance(info, dict) or info.get("kind") != CONTROLLER_KIND:
+            raise ValueError(f"{path} holds a Q-function but no NFQ speed controller")
+        if info.get("version") != CONTROLLER_VERSION:
+            raise ValueError(
+                f"{path} is controller version {info.get('version')!r}; this nfqdrive reads "
+                f"version {CONTROLLER_VERSION}"
+            )
+        return cls(q, SpeedTaskConfig.from_dict(info["task"]), **kwargs)
+
+
+class RandomIntegratingController:
+    """Uniformly random dU through the integrating output (data collection without a policy).
+
+    ``hold_cycles`` > 1 repeats each random action for that many cycles, which lets U wander
+    further than an unbiased random walk of single steps.
+    """
+
+    def __init__(self, task: SpeedTask | SpeedTaskConfig | None = None, *,
+                 rng: np.random.Generator, hold_cycles: int = 1) -> None:
+        self.task = task if isinstance(task, SpeedTask) else SpeedTask(task)
+        if hold_cycles < 1:
+            raise ValueError(f"hold_cycles must be >= 1, got {hold_cycles}")
+        self.rng = rng
+        self.hold_cycles = int(hold_cycles)
+        self.u = np.zeros(0)
+        self.last_states = np.zeros((0, 4))
+        self.last_actions = np.zeros(0, dtype=np.int64)
+        self._cycle = 0
+
+    def reset(self, u0: np.ndarray) -> None:
+        """Start from integrated output u0 (normalised)."""
+        u0 = np.atleast_1d(np.asarray(u0, dtype=float))
+        self.u = np.clip(u0, self.task.config.u_min, self.task.config.u_max)
+        self._cycle = 0
+
+    def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
+        """The next amplifier input: U plus a random dU."""
+        n = self.u.size
+        target = as_motor_vector(target, n, "target")
+        self.last_states = self.task.state(reading, self.u, target)
+        if self._cycle % self.hold_cycles == 0:
+            self.last_actions = self.rng.integers(self.task.n_actions, size=n)
+        self._cycle += 1
+        self.u = self.task.integrate(self.u, self.last_actions)
+        return self.u.copy()
+
+
+def untrained_q(task: SpeedTask, *, seed: int, hidden: tuple[int, ...] = (10, 10),
+                init_range: float = 0.5) -> QFunction:
+    """A randomly initialised sigmoid network over (I, U, E, w, dU): the paper's starting point.
+
+    Weights uniform in [-init_range, init_range]; inputs scaled by nominal magnitudes.
+    """
+    rng = np.random.default_rng(seed)
+    sizes = [5, *hidden, 1]
+    layers = [
+        (rng.uniform(-init_range, init_range, (n_out, n_in)),
+         rng.uniform(-init_range, init_range, n_out))
+        for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True)
+    ]
+    return QFunction(layers, ["sigmoid"] * len(layers), task.action_values,
+                     input_scale=1.0 / NOMINAL_INPUT_SCALE)

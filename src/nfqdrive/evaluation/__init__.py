@@ -1,0 +1,1 @@
+"""Evaluation: task sets, rollouts, per-task metrics, the optimality bound, figures and reports."""

@@ -1,0 +1,256 @@
+"""The limit: fewest cycles outside the band any controller with the integrating actions can get.
+
+Dynamic programming on a grid of the noise-free plant's state (end-of-cycle wheel speed w on a
+fine grid, previous integrated output U on the 0.01 lattice the actions move on). The plant is
+Markov in (w, U) for the quasi-static-current simulator without latency, so a finite-horizon DP
+over the task's cycles gives the minimum of the very figure the controllers are scored on —
+readings with |E| >= band — up to the speed grid's rounding (a finer grid agrees to about one
+step; tested). "Reach and hold" is built in: the DP optimises the whole horizon.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from nfqdrive.evaluation.tasks import U_LATTICE_STEP, TaskSet
+from nfqdrive.plants.dc_motor import DCMotor, MotorParams
+
+#: Maps (speed (N,) rad/s, applied u (N,)) to (speed one cycle later (N,), reading (N,) rad/s).
+StepFunction = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class TransitionTable:
+    """One cycle of a deterministic plant from every (speed grid point, lattice input).
+
+    Attributes:
+        speed_grid: Grid of end-of-cycle speeds, rad/s, (S,).
+        u_grid: Applied inputs on the lattice, (K,).
+        next_index: Index into ``speed_grid`` nearest to the speed one cycle later, (S, K).
+        reading: Speed the plant reports for that cycle, rad/s, (S, K).
+    """
+
+    speed_grid: np.ndarray
+    u_grid: np.ndarray
+    next_index: np.ndarray
+    reading: np.ndarray
+
+    @classmethod
+    def build(cls, step: StepFunction, speed_grid: np.ndarray, u_grid: np.ndarray):
+        """Tabulate ``step`` on the grid (one vectorised call)."""
+        s, k = speed_grid.size, u_grid.size
+        speed = np.repeat(speed_grid, k)
+        u = np.tile(u_grid, s)
+        nxt, reading = step(speed, u)
+        spacing = speed_grid[1] - speed_grid[0]
+        idx = np.rint((nxt - speed_grid[0]) / spacing).astype(np.int64)
+        return cls(speed_grid, u_grid, np.clip(idx, 0, s - 1).reshape(s, k),
+                   reading.reshape(s, k))
+
+    def nearest_speed_index(self, speed: np.ndarray) -> np.ndarray:
+        """Grid index nearest to each speed."""
+        spacing = self.speed_grid[1] - self.speed_grid[0]
+        idx = np.rint((np.asarray(speed) - self.speed_grid[0]) / spacing).astype(np.int64)
+        return np.clip(idx, 0, self.speed_grid.size - 1)
+
+
+def motor_step_function(load: str, params: MotorParams | None = None) -> StepFunction:
+    """One noise-free, latency-free cycle of the DC-motor simulator under ``load``."""
+    p = (params if params is not None else MotorParams()).noise_free().replace(latency_cycles=0)
+
+    def step(speed: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        motor = DCMotor(p, n_motors=speed.size, load=load)
+        motor.reset(seed=0, speed=speed, u=u)
+        reading = motor.step(u)
+        return motor.true_speed, reading.speed
+
+    return step
+
+
+@lru_cache(maxsize=8)
+def motor_table(load: str, params: MotorParams, speed_step: float = 0.2) -> TransitionTable:
+    """The transition table of the simulated drive under ``load`` (cached per load)."""
+    limit = params.max_speed + 15.0
+    n = int(np.ceil(limit / speed_step))
+    speed_grid = np.arange(-n, n + 1) * speed_step  # holds 0 exactly: stiction lives there
+    u_grid = np.round(np.arange(-1.0, 1.0 + 1e-9, U_LATTICE_STEP), 10)
+    return TransitionTable.build(motor_step_function(load, params), speed_grid, u_grid)
+
+
+def lattice_shifts(action_values: np.ndarray, step: float = U_LATTICE_STEP) -> np.ndarray:
+    """Each action dU as a whole number of lattice steps; ValueError if one is not."""
+    shifts = np.rint(np.asarray(action_values) / step)
+    if not np.allclose(shifts * step, action_values, atol=1e-9):
+        raise ValueError(
+            f"the bound needs actions on the {step} lattice of U, got {list(action_values)}"
+        )
+    return shifts.astype(np.int64)
+
+
+def min_steps_outside(
+    table: TransitionTable,
+    action_values: np.ndarray,
+    band: float,
+    targets: np.ndarray,
+    initial_speed: np.ndarray,
+    initial_u: np.ndarray,
+) -> np.ndarray:
+    """Fewest decisions with |target - reading| >= band over each task's horizon.
+
+    For a constant target this is the exact finite-horizon optimum. A controller cannot see a
+    set-point change coming, so for a target sequence the bound must not either: in each
+    segment it follows the policy that is optimal if the current target stayed to the end
+    (ties broken towards the smallest |dU|), and counts readings against the real targets.
+
+    Args:
+        table: The plant's transition table.
+        action_values: Integrating actions dU (multiples of the lattice step).
+        band: Tolerance, rad/s.
+        targets: Target speed per task and decision, rad/s, (n, T).
+        initial_speed: Speed at the first decision (its reading), rad/s, (n,).
+        initial_u: Integrated output before the first decision (on the lattice), (n,).
+
+    Returns:
+        Minimal count per task, (n,) ints; the reading at decision 0 counts as in the rollouts.
+    """
+    if not band > 0.0:
+        raise ValueError(f"band must be > 0 rad/s, got {band}")
+    shifts = lattice_shifts(action_values)
+    targets = np.atleast_2d(np.asarray(targets, dtype=float))
+    initial_speed = np.asarray(initial_speed, dtype=float)
+    initial_u = np.asarray(initial_u, dtype=float)
+    constant = np.all(targets == targets[:, :1], axis=1)
+    result = np.zeros(targets.shape[0], dtype=int)
+    if constant.any():
+        result[constant] = _constant_target_steps(
+            table, shifts, band, targets[constant], initial_speed[constant], initial_u[constant]
+        )
+    for row in np.flatnonzero(~constant):
+        result[row] = _sequence_steps(table, shifts, band, targets[row], initial_speed[row],
+                                      initial_u[row])
+    return result
+
+
+def _cost_to_go(table: TransitionTable, shifts: np.ndarray, band: float, targets: np.ndarray,
+                keep_all: bool = False):
+    """Backward DP. Returns cost_to_go[t] (n, S, K) for t = 0 (or every t if keep_all):
+    fewest outside readings at decisions t+1 .. T-1 from state (w, U_prev) at decision t."""
+    n, horizon = targets.shape
+    s, k = table.next_index.shape
+    flat_next = (table.next_index * k + np.arange(k)[None, :]).ravel()  # state after applying u_k
+    dtype = np.uint8 if horizon < 255 else np.int32
+    cost_to_go = np.zeros((n, s * k), dtype=dtype)
+    history = [cost_to_go] if keep_all else None
+    reading = table.reading.ravel()[None, :]
+    best = np.empty((n, s, k), dtype=dtype)
+    for t in range(horizon - 2, -1, -1):
+        after_u = np.take(cost_to_go, flat_next, axis=1)
+        after_u += (np.abs(targets[:, t + 1, None] - reading) >= band).astype(dtype)
+        after_u = after_u.reshape(n, s, k)
+        # min over actions of after_u at U index j + shift (clipped at the lattice ends)
+        best[...] = np.iinfo(dtype).max
+        for d in shifts:
+            if d >= 0:
+                np.minimum(best[:, :, : k - d], after_u[:, :, d:], out=best[:, :, : k - d])
+                if d:
+                    np.minimum(best[:, :, k - d:], after_u[:, :, k - 1:], out=best[:, :, k - d:])
+            else:
+                np.minimum(best[:, :, -d:], after_u[:, :, : k + d], out=best[:, :, -d:])
+                np.minimum(best[:, :, :-d], after_u[:, :, :1], out=best[:, :, :-d])
+        cost_to_go = best.reshape(n, s * k).copy()
+        if keep_all:
+            history.append(cost_to_go)
+    if keep_all:
+        return [h.reshape(n, s, k) for h in history[::-1]]
+    return cost_to_go.reshape(n, s, k)
+
+
+def _initial_indices(table: TransitionTable, initial_speed, initial_u):
+    k = table.u_grid.size
+    w0 = table.nearest_speed_index(initial_speed)
+    j0 = np.clip(np.rint((np.asarray(initial_u) - table.u_grid[0]) / U_LATTICE_STEP), 0, k - 1)
+    return w0, j0.astype(np.int64)
+
+
+def _constant_target_steps(table, shifts, band, targets, initial_speed, initial_u):
+    n = targets.shape[0]
+    cost_to_go = _cost_to_go(table, shifts, band, targets)
+    w0, j0 = _initial_indices(table, initial_speed, initial_u)
+    first = (np.abs(targets[:, 0] - initial_speed) >= band).astype(int)
+    return first + cost_to_go[np.arange(n), w0, j0].astype(int)
+
+
+def _sequence_steps(table, shifts, band, targets, initial_speed, initial_u) -> int:
+    """Non-anticipating bound for one task whose target changes (see min_steps_outside)."""
+    horizon = targets.size
+    k = table.u_grid.size
+    w, j = (int(x[0]) for x in _initial_indices(table, [initial_speed], [initial_u]))
+    count = int(abs(targets[0] - initial_speed) >= band)
+    order = np.argsort(np.abs(shifts), kind="stable")  # ties: the smallest |dU| wins
+    starts = [0, *(np.flatnonzero(np.diff(targets)) + 1).tolist()]
+    for seg, start in enumerate(starts):
+        end = starts[seg + 1] if seg + 1 < len(starts) else horizon
+        # the policy believes the current target holds to the end of the task
+        believed = np.full((1, horizon - start), targets[start])
+        plan = _cost_to_go(table, shifts, band, believed, keep_all=True)
+        for t in range(start, end):
+            if t == horizon - 1:
+                break
+            ctg_next = plan[t - start + 1][0]
+            options = []
+            for a in order:
+                col = min(max(j + int(shifts[a]), 0), k - 1)
+                outside = abs(targets[start] - table.reading[w, col]) >= band
+                options.append((int(outside) + int(ctg_next[table.next_index[w, col], col]),
+                                col))
+            col = min(options, key=lambda item: item[0])[1]
+            reading = table.reading[w, col]
+            w, j = int(table.next_index[w, col]), col
+            count += int(abs(targets[t + 1] - reading) >= band)
+    return count
+
+
+def bound_for_tasks(
+    tasks: TaskSet,
+    action_values: np.ndarray,
+    band: float,
+    params: MotorParams | None = None,
+    speed_step: float = 0.2,
+) -> np.ndarray:
+    """:func:`min_steps_outside` for every task of a task set on the simulated drive."""
+    params = params if params is not None else MotorParams()
+    result = np.zeros(tasks.n_tasks, dtype=int)
+    loads = np.array(tasks.loads)
+    for load in dict.fromkeys(tasks.loads):
+        idx = np.flatnonzero(loads == load)
+        table = motor_table(load, params.noise_free().replace(latency_cycles=0), speed_step)
+        result[idx] = min_steps_outside(
+            table, np.asarray(action_values), band, tasks.targets[idx],
+            tasks.initial_speed[idx], tasks.initial_u[idx],
+        )
+    return result
+
+
+def bang_bang_steps(
+    tasks: TaskSet, band: float, params: MotorParams | None = None
+) -> np.ndarray:
+    """Decisions outside the band before first entry with |u| = 1 at once (no integrator).
+
+    The physical limit of the actuator without the integrating output's rate limit: full duty
+    towards the target from the first decision, counted until the reading first enters the band
+    (holding is not required). inf where the band is never entered within the horizon.
+    """
+    p = (params if params is not None else MotorParams()).noise_free().replace(latency_cycles=0)
+    motor = DCMotor(p, n_motors=tasks.n_tasks, load=list(tasks.loads))
+    reading = motor.reset(seed=0, speed=tasks.initial_speed, u=tasks.initial_u)
+    result = np.full(tasks.n_tasks, np.inf)
+    for t in range(tasks.cycles):
+        error = tasks.targets[:, t] - reading.speed
+        entered = (np.abs(error) < band) & ~np.isfinite(result)
+        result[entered] = t
+        reading = motor.step(np.sign(error))
+    return result

@@ -1,0 +1,121 @@
+"""Per-task figures of a speed controller: steps outside the band, reach, settling, overshoot."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nfqdrive.evaluation.rollout import Rollout
+
+#: Cycles at the end of a task over which the steady-state error is averaged.
+STEADY_WINDOW = 20
+
+
+@dataclass(frozen=True)
+class TaskMetrics:
+    """Figures per task (arrays of shape (n,)); times in cycles, speeds in rad/s.
+
+    Attributes:
+        steps_outside_band: Decisions with |E| >= band (x c = the paper's cumulated cost).
+        time_to_reach: First decision inside the band after the last set-point change (inf if
+            never).
+        settling_time: First decision after which the speed stays inside the band to the end
+            of the task, counted from the last set-point change (inf if never).
+        overshoot: Largest excursion past the target of each set point, rad/s (>= 0).
+        steady_state_error: Mean |E| over the last ``STEADY_WINDOW`` decisions, rad/s.
+        effort: Sum of |dU| over the task (chatter shows here), normalised input.
+        settled: Inside the band for the whole last ``STEADY_WINDOW`` decisions.
+    """
+
+    steps_outside_band: np.ndarray
+    time_to_reach: np.ndarray
+    settling_time: np.ndarray
+    overshoot: np.ndarray
+    steady_state_error: np.ndarray
+    effort: np.ndarray
+    settled: np.ndarray
+
+    def summary(self) -> dict[str, float]:
+        """Totals and means over tasks (JSON-able; inf becomes None)."""
+        finite_settle = self.settling_time[np.isfinite(self.settling_time)]
+        return {
+            "tasks": int(self.steps_outside_band.size),
+            "steps_outside_band": int(self.steps_outside_band.sum()),
+            "settled_fraction": float(self.settled.mean()),
+            "mean_time_to_reach": _finite_mean(self.time_to_reach),
+            "mean_settling_time": float(finite_settle.mean()) if finite_settle.size else None,
+            "max_overshoot": float(self.overshoot.max()),
+            "mean_overshoot": float(self.overshoot.mean()),
+            "mean_steady_state_error": float(self.steady_state_error.mean()),
+            "mean_effort": float(self.effort.mean()),
+        }
+
+
+def _finite_mean(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if finite.size == values.size else None
+
+
+def task_metrics(run: Rollout, band: float) -> TaskMetrics:
+    """Compute :class:`TaskMetrics` from a rollout with tolerance ``band`` (rad/s)."""
+    if not band > 0.0:
+        raise ValueError(f"band must be > 0 rad/s, got {band}")
+    error = run.error
+    n, cycles = error.shape
+    inside = np.abs(error) < band
+    outside = ~inside
+    # Time to reach and settling count from the last set-point change of each task.
+    change = np.zeros((n, cycles), dtype=bool)
+    change[:, 1:] = run.target[:, 1:] != run.target[:, :-1]
+    last_change = np.where(change.any(axis=1), cycles - 1 - np.argmax(change[:, ::-1], axis=1), 0)
+    time_to_reach = np.full(n, np.inf)
+    settling = np.full(n, np.inf)
+    overshoot = np.zeros(n)
+    for k in range(n):
+        segment_inside = inside[k, last_change[k]:]
+        hits = np.flatnonzero(segment_inside)
+        if hits.size:
+            time_to_reach[k] = hits[0]
+        if segment_inside[-1]:
+            misses = np.flatnonzero(~segment_inside)
+            settling[k] = misses[-1] + 1 if misses.size else 0
+        overshoot[k] = _overshoot(run.speed[k], run.target[k], run.speed[k, 0])
+    window = min(STEADY_WINDOW, cycles)
+    return TaskMetrics(
+        steps_outside_band=outside.sum(axis=1),
+        time_to_reach=time_to_reach,
+        settling_time=settling,
+        overshoot=overshoot,
+        steady_state_error=np.abs(error[:, -window:]).mean(axis=1),
+        effort=np.abs(run.delta_u).sum(axis=1),
+        settled=inside[:, -window:].all(axis=1),
+    )
+
+
+def _overshoot(speed: np.ndarray, target: np.ndarray, start: float) -> float:
+    """Largest excursion past the target in the direction of travel, over each set point."""
+    worst = 0.0
+    bounds = np.flatnonzero(np.diff(target)) + 1
+    segment_start = 0
+    for end in [*bounds.tolist(), target.size]:
+        goal = target[segment_start]
+        origin = start if segment_start == 0 else target[segment_start - 1]
+        direction = np.sign(goal - origin)
+        if direction != 0:
+            past = direction * (speed[segment_start:end] - goal)
+            worst = max(worst, float(past.max(initial=0.0)))
+        segment_start = end
+    return worst
+
+
+def optimality_ratio(steps_outside: np.ndarray | int, bound_steps: np.ndarray | int) -> float:
+    """Controller's steps outside the band / the bound's, summed over a task set (>= 1 ideally).
+
+    Returns inf when the bound is 0 but the controller is not, 1.0 when both are 0.
+    """
+    total = float(np.sum(steps_outside))
+    best = float(np.sum(bound_steps))
+    if best == 0.0:
+        return 1.0 if total == 0.0 else float("inf")
+    return total / best

@@ -1,0 +1,188 @@
+"""Growing-batch NFQ on a single motor (paper section III-A): act, log, refit every 2 episodes."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nfqdrive.control.nfq_controller import NFQController, untrained_q
+from nfqdrive.control.task import STATE_NAMES, SpeedTask, SpeedTaskConfig
+from nfqdrive.data import TransitionLog
+from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
+from nfqdrive.plants.dc_motor import DCMotor, MotorParams
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """The growing-batch learning run of paper section III-A (defaults: the paper's)."""
+
+    load: str = "air"
+    """Load condition the motor learns on (the paper: the free motor, L0 ``air``)."""
+    episodes: int = 60
+    """Episodes of interaction (the paper: 60 x 100 cycles = 6 000 transitions, 198 s)."""
+    episodes_per_fit: int = 2
+    """NFQ runs on all data so far after every this many episodes (the paper: 2)."""
+    epsilon: float = 0.2
+    """Probability of a random action per decision while collecting (the paper: 20 %)."""
+    iterations_per_fit: int = 2
+    """NFQ iterations (pattern set + Rprop training) per NFQ call; warm-started from the last
+    Q-function, so the 30 calls of a 60-episode run add up to 60 iterations."""
+    relabel_targets: int = 0
+    """Extra copies of every recorded motor transition with other random targets
+    (E = w_d - w recomputed, cost recomputed): the target does not change the motor's
+    dynamics, so this adds patterns without interaction. 0 = the paper's method."""
+    hint_to_goal: float = 0.0
+    """Fraction of hint-to-goal patterns (states inside the band, target 0); 0 = off."""
+    task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
+    """The control task (actions dU, band, cost c, episode length, target range)."""
+    nfq: NFQConfig = field(default_factory=NFQConfig)
+    """Network and Rprop settings (the paper: 5-10-10-1 sigmoid, 300 epochs, Rprop)."""
+    seed: int = 0
+    """Seeds the plant noise, targets, exploration and network initialisation."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.episodes_per_fit < 1 or self.iterations_per_fit < 1:
+            raise ValueError("episodes, episodes_per_fit and iterations_per_fit must be >= 1")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if self.relabel_targets < 0:
+            raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
+
+    def to_dict(self) -> dict:
+        """JSON-able dict (nested configs included)."""
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        data["task"] = self.task.to_dict()
+        data["nfq"] = self.nfq.to_dict()
+        return data
+
+
+@dataclass
+class LearningResult:
+    """What a learning run produced."""
+
+    controller: NFQController
+    transitions: Transitions
+    interaction_seconds: float
+    """Simulated plant time of all episodes, s."""
+    training_seconds: float
+    """Wall time spent in NFQ, s."""
+    snapshots: list[tuple[int, QFunction]]
+    """(transitions so far, Q-function) after every NFQ call, for learning curves."""
+    early_trace: dict[str, np.ndarray]
+    """The first episodes' speed, target, U and chosen dU (paper fig. 5)."""
+
+
+def relabel(transitions: Transitions, task: SpeedTask, copies: int,
+            rng: np.random.Generator) -> Transitions:
+    """``copies`` extra versions of each transition with random targets (state column E)."""
+    if copies == 0:
+        return transitions
+    parts = [transitions]
+    for _ in range(copies):
+        targets = task.sample_targets(rng, len(transitions))
+        states = transitions.states.copy()
+        nxt = transitions.next_states.copy()
+        states[:, 2] = targets - states[:, 3]
+        nxt[:, 2] = targets - nxt[:, 3]
+        parts.append(Transitions(states, transitions.actions, task.cost(states), nxt,
+                                 transitions.terminal))
+    return Transitions.concatenate(parts)
+
+
+def goal_states(transitions: Transitions, task: SpeedTask, rng: np.random.Generator):
+    """Recorded states moved inside the band (|E| < band / 2): the hint-to-goal region."""
+    states = transitions.states.copy()
+    states[:, 2] = rng.uniform(-0.5, 0.5, len(states)) * task.config.band
+    return states
+
+
+def learn_growing_batch(
+    config: LearningConfig,
+    params: MotorParams | None = None,
+    *,
+    log_path: Path | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> LearningResult:
+    """Learn a speed controller from scratch on one simulated motor (paper section III-A).
+
+    Start from a random network; each episode holds a new random target for
+    ``task.episode_cycles`` cycles, acting epsilon-greedily; the motor runs on between episodes
+    as a real one would. After every ``episodes_per_fit`` episodes NFQ runs on all data so far.
+    Transitions go to ``log_path`` (a transition log) as they are collected.
+    """
+    params = params if params is not None else MotorParams()
+    task = SpeedTask(config.task)
+    rng = np.random.default_rng(config.seed)
+    plant = DCMotor(params, load=config.load)
+    reading = plant.reset(seed=int(rng.integers(2**31)))
+    q = untrained_q(task, seed=config.seed, hidden=config.nfq.hidden,
+                    init_range=config.nfq.init_range)
+    controller = NFQController(q, task, epsilon=config.epsilon, rng=rng)
+    controller.reset(np.zeros(1))
+    nfq_config = dataclasses.replace(config.nfq, hint_to_goal=config.hint_to_goal)
+    log = None
+    if log_path is not None:
+        log = TransitionLog(log_path, STATE_NAMES, task.action_values, mode="w", metadata={
+            "plant": "DCMotor", "load": config.load, "cycle_time_s": params.cycle_time,
+            "units": {"current": "A", "u": "normalised", "error": "rad/s", "speed": "rad/s"},
+            "learning": config.to_dict(),
+        })
+    recorded: list[Transitions] = []
+    snapshots: list[tuple[int, QFunction]] = []
+    trace = {k: [] for k in ("speed", "target", "u", "delta_u")}
+    training_seconds = 0.0
+    trained: QFunction | None = None
+    cycles = config.task.episode_cycles
+    try:
+        for episode in range(config.episodes):
+            target = task.sample_targets(rng, 1)
+            states = np.empty((cycles, 4))
+            next_states = np.empty((cycles, 4))
+            actions = np.empty(cycles, dtype=np.int64)
+            for t in range(cycles):
+                u = controller(reading, target)
+                states[t] = controller.last_states[0]
+                actions[t] = controller.last_actions[0]
+                reading = plant.step(u)
+                next_states[t] = task.state(reading, controller.u, target)[0]
+                if episode < 2:
+                    trace["speed"].append(reading.speed[0])
+                    trace["target"].append(target[0])
+                    trace["u"].append(u[0])
+                    trace["delta_u"].append(task.action_values[actions[t]])
+            batch = Transitions(states, actions, task.cost(states), next_states,
+                                np.zeros(cycles, dtype=bool))
+            recorded.append(batch)
+            if log is not None:
+                log.append(batch.states, batch.actions, batch.costs, batch.next_states,
+                           episode=episode, step=np.arange(cycles))
+            if (episode + 1) % config.episodes_per_fit == 0 or episode + 1 == config.episodes:
+                data = Transitions.concatenate(recorded)
+                patterns = relabel(data, task, config.relabel_targets, rng)
+                goals = goal_states(patterns, task, rng) if config.hint_to_goal > 0 else None
+                start = time.perf_counter()
+                trained = fit(patterns, task.action_values, nfq_config,
+                              config.iterations_per_fit, q=trained, goal_states=goals)
+                training_seconds += time.perf_counter() - start
+                snapshots.append((len(data), trained))
+                controller.q = trained
+            if progress is not None:
+                progress(episode + 1, config.episodes)
+    finally:
+        if log is not None:
+            log.close()
+    data = Transitions.concatenate(recorded)
+    final = NFQController(trained if trained is not None else q, task)
+    return LearningResult(
+        controller=final,
+        transitions=data,
+        interaction_seconds=config.episodes * cycles * params.cycle_time,
+        training_seconds=training_seconds,
+        snapshots=snapshots,
+        early_trace={k: np.array(v) for k, v in trace.items()},
+    )

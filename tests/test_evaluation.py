@@ -1,0 +1,129 @@
+"""Tests for task sets, rollouts, metrics and the optimality bound (nfqdrive.evaluation)."""
+
+import numpy as np
+import pytest
+
+from nfqdrive.control.task import SpeedTask
+from nfqdrive.evaluation.bound import (
+    TransitionTable,
+    bang_bang_steps,
+    bound_for_tasks,
+    min_steps_outside,
+)
+from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
+from nfqdrive.evaluation.rollout import Rollout, rollout
+from nfqdrive.evaluation.tasks import TaskSet, make_task_set, sequence_task
+from nfqdrive.plants.protocol import Reading
+
+ACTIONS = SpeedTask().action_values
+
+
+def _instant_plant_table():
+    """A plant whose speed is 100 * u at once: reachable sets can be worked out by hand."""
+    grid = np.arange(-1500, 1501) * 0.1
+    u = np.round(np.arange(-1.0, 1.0 + 1e-9, 0.01), 10)
+
+    def step(speed, u_applied):
+        return 100.0 * u_applied, 100.0 * u_applied
+
+    return TransitionTable.build(step, grid, u)
+
+
+def test_bound_is_exact_on_a_hand_solved_plant():
+    table = _instant_plant_table()
+    # 0 -> 45 rad/s with band 5: U must land in (0.40, 0.50). No single dU and no sum of two
+    # dUs does (0.3 + 0.1 = 0.40 is on the edge, outside); 0.3 + 0.1 + 0.01 = 0.41 does. So
+    # readings at decisions 0, 1, 2 are outside, decision 3 onwards inside: 3.
+    steps = min_steps_outside(table, ACTIONS, 5.0, np.full((1, 50), 45.0),
+                              np.zeros(1), np.zeros(1))
+    assert steps.tolist() == [3]
+    # 0 -> 30: one step of +0.3 lands inside: only decision 0 is outside.
+    steps = min_steps_outside(table, ACTIONS, 5.0, np.full((1, 50), 30.0),
+                              np.zeros(1), np.zeros(1))
+    assert steps.tolist() == [1]
+    # Already inside: zero.
+    steps = min_steps_outside(table, ACTIONS, 5.0, np.full((1, 50), 2.0),
+                              np.zeros(1), np.zeros(1))
+    assert steps.tolist() == [0]
+
+
+def test_bound_counts_a_set_point_change_in_the_middle():
+    table = _instant_plant_table()
+    targets = np.concatenate([np.full(20, 30.0), np.full(20, -30.0)])[None, :]
+    # decision 0 outside (0 vs 30); at the change, U = 0.3 -> needs -0.6: two steps of -0.3,
+    # so decisions 20 (reading 30 vs -30) and 21 (reading 0) are outside.
+    steps = min_steps_outside(table, ACTIONS, 5.0, targets, np.zeros(1), np.zeros(1))
+    assert steps.tolist() == [3]
+
+
+def test_bound_rejects_actions_off_the_lattice():
+    with pytest.raises(ValueError, match="lattice"):
+        min_steps_outside(_instant_plant_table(), np.array([0.005]), 5.0, np.ones((1, 3)),
+                          np.zeros(1), np.zeros(1))
+
+
+class HoldController:
+    """Always dU = 0: keeps its initial input."""
+
+    def reset(self, u0):
+        self.u = np.asarray(u0, dtype=float).copy()
+
+    def __call__(self, reading: Reading, target):
+        return self.u.copy()
+
+
+def test_a_controller_that_never_acts_scores_as_badly_as_it_should():
+    tasks = make_task_set("floor", 6, seed=3)
+    run = rollout(HoldController(), tasks, seed=0)
+    metrics = task_metrics(run, 5.0)
+    bound = bound_for_tasks(tasks, ACTIONS, 5.0)
+    # It never leaves the previous set point, so every decision of every task is outside.
+    assert metrics.steps_outside_band.tolist() == [tasks.cycles] * tasks.n_tasks
+    assert not metrics.settled.any()
+    assert optimality_ratio(metrics.steps_outside_band, bound) > 2.0
+    assert np.all(bound < tasks.cycles)
+
+
+def test_metrics_agree_with_a_hand_computed_trace():
+    speed = np.array([[0.0, 10.0, 18.0, 22.0, 21.0, 20.0, 19.0, 20.0]])
+    target = np.full_like(speed, 20.0)
+    run = Rollout(speed=speed, current=np.zeros_like(speed),
+                  u=np.array([[0.1, 0.2, 0.2, 0.15, 0.15, 0.15, 0.15, 0.15]]),
+                  target=target, initial_u=np.zeros(1), cycle_time=0.033)
+    m = task_metrics(run, 5.0)
+    assert m.steps_outside_band.tolist() == [2]  # |E| = 20, 10
+    assert m.time_to_reach.tolist() == [2]
+    assert m.settling_time.tolist() == [2]
+    assert m.overshoot.tolist() == [2.0]
+    assert m.effort.tolist() == pytest.approx([0.25])
+    assert m.steady_state_error.tolist() == pytest.approx([np.mean([20, 10, 2, 2, 1, 0, 1, 0])])
+    assert m.settled.tolist() == [False]  # the trace is shorter than the steady window
+
+
+def test_task_sets_are_deterministic_and_chained():
+    a, b = make_task_set("air", 5, seed=1), make_task_set("air", 5, seed=1)
+    assert np.array_equal(a.targets, b.targets)
+    assert not np.array_equal(a.targets, make_task_set("air", 5, seed=2).targets)
+    assert np.all(np.abs(np.diff(a.targets[:, 0])) >= 10.0)
+    # Each task starts near the previous target (lattice rounding of the input only).
+    assert np.all(np.abs(a.initial_speed[1:] - a.targets[:-1, 0]) < 5.0)
+    reach = a.targets.max()
+    assert reach <= 0.9 * 121.0
+
+
+def test_bad_task_configuration_is_rejected():
+    with pytest.raises(ValueError, match="unknown load"):
+        make_task_set("moon")
+    with pytest.raises(ValueError, match="cannot be told apart"):
+        make_task_set("air", band=100.0)
+    with pytest.raises(ValueError, match="band"):
+        task_metrics(rollout(HoldController(), sequence_task("air", [10.0], 5)), 0.0)
+    with pytest.raises(ValueError, match="at least one task"):
+        TaskSet("empty", (), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
+
+
+def test_bang_bang_is_no_slower_than_the_integrating_bound():
+    tasks = make_task_set("heavy", 4, seed=0)
+    bang = bang_bang_steps(tasks, 5.0)
+    bound = bound_for_tasks(tasks, ACTIONS, 5.0)
+    assert np.all(bang <= bound)
