@@ -22,13 +22,16 @@ round trip well under 5 ms.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController, untrained_q
 from nfqdrive.control.task import SpeedTask
+from nfqdrive.plants import Reading
 from nfqdrive.plants.serial_plant import SerialPlant
 from nfqdrive.runtime import LoopConfig, LoopResult, run_loop, schedule
 
@@ -57,6 +60,30 @@ def one_run(path: str, cycles: int, *, spin: float, realtime: bool) -> LoopResul
                         config=LoopConfig(period=0.033, spin=spin, realtime=realtime))
     finally:
         plant.close()
+
+
+class _NullPlant:
+    n_motors = 1
+    cycle_time = 0.033
+
+    def __init__(self) -> None:
+        self.reading = Reading(current=np.zeros(1), speed=np.zeros(1))
+
+    def reset(self, *, seed: int | None = None) -> Reading:
+        return self.reading
+
+    def step(self, u: np.ndarray) -> Reading:
+        return self.reading
+
+
+def loop_overhead_us(cycles: int = 50_000) -> float:
+    """The loop's own work per cycle (records, checks), unpaced, with a plant and a policy
+    that do nothing, microseconds."""
+    u = np.zeros(1)
+    start = time.perf_counter()
+    run_loop(_NullPlant(), lambda reading, target: u, 0.0, cycles=cycles,
+             config=LoopConfig(paced=False, handle_signals=False))
+    return 1e6 * (time.perf_counter() - start) / cycles
 
 
 def summarise(result: LoopResult) -> dict[str, float]:
@@ -134,6 +161,11 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         print_table(f"33 ms loop over NFQ1 serial against sim-board, {args.cycles} cycles, "
                     f"spin {1e3 * args.spin:g} ms, {main_run.realtime}",
                     {"main": {k: v for k, v in summary.items() if k != "realtime"}})
+        overhead = loop_overhead_us()
+        summary["loop_overhead_us_per_cycle"] = overhead
+        print(f"loop's own work per cycle (null plant and policy, unpaced): {overhead:.1f} us")
+        print(f"load average during the run: {os.getloadavg()[0]:.2f} (1 min), "
+              f"{os.cpu_count()} CPUs")
         print(f"stop: {main_run.stop_reason}; goal median period error < 0.5 ms: "
               f"{'met' if summary['period_err_median_ms'] < 0.5 else 'MISSED'}; "
               f"decision + round trip p99 < 5 ms: "

@@ -367,6 +367,15 @@ def test_collect_train_run_end_to_end_over_the_serial_sim_board(cli, tmp_path: P
         assert result.exit_code == 0, result.output
         assert controller.exists()
 
+        # the learned controller collects the next batch (epsilon-greedy), here unpaced
+        log2 = tmp_path / "log2.parquet"
+        result = cli("collect", "--plant", "sim", "--fast", "--policy", controller,
+                     "--episodes", 2, "--cycles", 10, "--out", log2, "--quiet", "--no-realtime")
+        assert result.exit_code == 0, result.output
+        again = read_log(log2)
+        assert len(again) == 20 and again.metadata["epsilon"] == 0.2
+        assert again.metadata["policy"] == str(controller.resolve())
+
         record = tmp_path / "run.npz"
         result = cli("run", controller, "--plant", f"serial:{path}", "--targets", "30,-30",
                      "--hold", 15, "--timeout", 0.5, "--record", record)

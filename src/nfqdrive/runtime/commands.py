@@ -150,16 +150,21 @@ class LiveView:
         speed = new.speed if new is not None else np.full(len(u), np.nan)
         extra = self.extra() if self.extra is not None else ""
         if self.tty:
-            from rich.table import Table
+            from rich.text import Text
 
-            table = Table(title=f"{self.title}  cycle {k + 1}/{self.total}  "
-                                f"t = {(k + 1) * self.period:.1f} s  {extra}")
-            for col in ("motor", "target rad/s", "speed rad/s", "u"):
-                table.add_column(col, justify="right")
+            # Plain styled text: a rich Table costs ~1.5-4 ms to render, Text ~0.2 ms, and
+            # rendering happens inside a control cycle.
+            view = Text()
+            view.append(f"{self.title}  ", style="bold")
+            view.append(f"cycle {k + 1}/{self.total}  t = {(k + 1) * self.period:.1f} s  "
+                        f"{extra}\n")
+            view.append(f"{'motor':>5}  {'target rad/s':>12}  {'speed rad/s':>12}  {'u':>7}\n",
+                        style="dim")
             for m in range(len(u)):
-                table.add_row(str(m), f"{target[m]:8.2f}", f"{speed[m]:8.2f}", f"{u[m]:+.3f}")
-            table.caption = f"overruns {self.overruns}  watchdog {self.watchdog}"
-            self._live.update(table, refresh=True)
+                view.append(f"{m:>5}  {target[m]:>12.2f}  {speed[m]:>12.2f}  {u[m]:>+7.3f}\n")
+            view.append(f"overruns {self.overruns}  watchdog {self.watchdog}",
+                        style="red" if self.overruns or self.watchdog else "dim")
+            self._live.update(view, refresh=True)
         else:
             def fmt(xs: Any, spec: str) -> str:
                 return ",".join(format(x, spec) for x in xs)

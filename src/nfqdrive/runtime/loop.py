@@ -431,6 +431,7 @@ def run_loop(
             rt = enter_realtime(cfg.realtime_priority, cfg.lock_memory)
         speed_limit = cfg.speed_limit if cfg.speed_limit is not None else math.inf
         current_limit = cfg.current_limit if cfg.current_limit is not None else math.inf
+        limited = cfg.speed_limit is not None or cfg.current_limit is not None
         u_last: np.ndarray = zeros
         watchdog_pending = not reading_ok
         consec_over = 0
@@ -494,8 +495,8 @@ def run_loop(
                 consec_wd = 0
                 watchdog_pending = False
                 reading, reading_ok, last_valid = new, True, new
-                if (np.max(np.abs(new.speed)) > speed_limit
-                        or np.max(np.abs(new.current)) > current_limit):
+                if limited and (np.max(np.abs(new.speed)) > speed_limit
+                                or np.max(np.abs(new.current)) > current_limit):
                     flags |= LIMIT
             else:
                 flags |= WATCHDOG
