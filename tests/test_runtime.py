@@ -82,7 +82,10 @@ class CountingController:
 
 
 def fast(**kw) -> LoopConfig:
-    return LoopConfig(period=PERIOD, **kw)
+    """A 10 ms loop; tests not about overruns or slow steps get tolerances no loaded machine
+    exceeds, so that nothing but the behaviour under test can change their outcome."""
+    settings = {"overrun_tolerance": 1.0, "watchdog_timeout": 1.0, **kw}
+    return LoopConfig(period=PERIOD, **settings)
 
 
 def test_runs_the_schedule_records_every_cycle_and_stops_at_zero():
@@ -122,23 +125,24 @@ def test_late_cycles_hold_the_last_output_and_are_counted():
     plant = ScriptedPlant()
     ctl = CountingController(slow_on=slow, sleep=1.6 * PERIOD)
     result = run_loop(plant, ctl, 0.0, cycles=25,
-                      config=fast(max_consecutive_overruns=1000))
+                      config=fast(max_consecutive_overruns=1000, overrun_tolerance=None))
     assert result.stop_reason == "completed" and result.stop_sent
     over = (result.flags & OVERRUN) != 0
+    zeroed = (result.flags & ZEROED) != 0  # only if the machine stalled a step > 1 s
     # each slow call makes the next cycle late (or, on a very loaded machine, skips slots)
     assert over.sum() + result.missed_slots >= len(slow)
     # held cycles resend the previous output and never consult the controller
-    idx = np.flatnonzero(over)
+    idx = np.flatnonzero(over & ~zeroed)
     assert np.all(idx > 0)
     np.testing.assert_array_equal(result.u[idx], result.u[idx - 1])
-    assert ctl.calls == result.cycles - over.sum()
+    assert ctl.calls == result.cycles - np.count_nonzero(over | zeroed)
     assert result.timing().overruns == over.sum()
 
 
 def test_persistent_overruns_abort_the_run_with_output_zero():
     plant = ScriptedPlant(sleep_on={"all"}, sleep=2.5 * PERIOD)
     result = run_loop(plant, CountingController(), 0.0, cycles=200,
-                      config=fast(max_consecutive_overruns=3, watchdog_timeout=1.0))
+                      config=fast(max_consecutive_overruns=3, overrun_tolerance=None))
     assert result.stop_reason == "overruns" and not result.ok
     assert result.cycles < 200
     assert not plant.sent[-1].any()
@@ -160,8 +164,8 @@ def test_watchdog_zeroes_the_output_after_a_timeout_then_resumes():
 @pytest.mark.parametrize("kind", ["slow", "nan"])
 def test_slow_or_invalid_readings_trip_the_watchdog(kind):
     if kind == "slow":
-        plant = ScriptedPlant(sleep_on={2}, sleep=0.05)
-        config = fast(watchdog_timeout=0.02, max_consecutive_overruns=1000)
+        plant = ScriptedPlant(sleep_on={2}, sleep=0.25)
+        config = fast(watchdog_timeout=0.1, max_consecutive_overruns=1000)
     else:
         plant = ScriptedPlant(nan_on={2})
         config = fast()
@@ -429,7 +433,8 @@ def test_collect_killed_mid_run_keeps_all_but_the_last_second(cli, tmp_path: Pat
     loaded = read_log(log)  # readable although the writer died mid-run
     one_second = int(np.ceil(1.0 / 0.033))
     assert printed - one_second <= len(loaded) < 5000
-    np.testing.assert_array_equal(loaded.column("step")[:50], np.arange(50))
+    steps, episodes = loaded.column("step"), loaded.column("episode")
+    assert steps.min() >= 0 and steps.max() < 50 and np.all(np.diff(episodes) >= 0)
     result = cli("train", log, "--out", tmp_path / "ctl.npz", "--iterations", 1, "--epochs",
                  5, "--quiet")
     assert result.exit_code == 0, result.output

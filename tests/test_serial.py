@@ -176,7 +176,7 @@ def test_channel_count_mismatch_and_silent_port_fail_the_handshake():
 def test_bad_or_missing_replies_raise_a_timeout_and_stop_the_motor(faults, counter):
     trace = io.StringIO()
     with BoardThread(SimBoard(seed=0, faults=faults, trace=trace)) as bt:
-        plant = SerialPlant(bt.path, timeout=0.05)
+        plant = SerialPlant(bt.path, timeout=T)
         plant.reset()  # SET 1 of the board
         plant.step([0.5])  # SET 2
         with pytest.raises(PlantTimeout) as info:
