@@ -1,0 +1,185 @@
+"""C export: a header and a source (float32, static const weights, <math.h> only) + host test."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import subprocess
+from importlib import resources
+from pathlib import Path
+from string import Template
+
+import numpy as np
+
+from nfqdrive.control.nfq_controller import NFQController
+from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
+from nfqdrive.export.network import FoldedPolicy, fold
+
+#: Flags the generated code is tested with (and must stay warning-free under).
+STRICT_CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
+#: Extra warnings for microcontrollers: no silent double arithmetic (software-emulated on
+#: most float-only FPUs), no implicit narrowing. The policy source passes these too.
+MCU_CFLAGS = ("-pedantic", "-Wdouble-promotion", "-Wconversion", "-Wshadow")
+
+
+def _template(name: str) -> Template:
+    text = resources.files("nfqdrive.export").joinpath("templates", name).read_text(
+        encoding="utf-8")
+    return Template(text)
+
+
+def c_float(value: float) -> str:
+    """A float32 C literal that parses back to exactly ``np.float32(value)``."""
+    v = np.float32(value)
+    if not np.isfinite(v):
+        raise ValueError(f"cannot write a non-finite weight ({value}) into C source")
+    # Shortest digits that round-trip in float32; scientific form always has '.' and an
+    # exponent, so the 'f' suffix is valid C for every value (including -0.).
+    return np.format_float_scientific(v, unique=True) + "f"
+
+
+def _array(values: np.ndarray, indent: str = "    ", per_line: int = 5) -> str:
+    flat = [c_float(v) for v in np.asarray(values).reshape(-1)]
+    lines = [", ".join(flat[i:i + per_line]) for i in range(0, len(flat), per_line)]
+    return (",\n" + indent).join(lines)
+
+
+def _matrix(name: str, m: np.ndarray, comment: str) -> str:
+    rows = ",\n".join("    {" + _array(row, indent="     ") + "}" for row in m)
+    n, k = m.shape
+    return f"/* {comment} */\nstatic const float {name}[{n}][{k}] = {{\n{rows}\n}};"
+
+
+def _vector(name: str, v: np.ndarray, comment: str) -> str:
+    return (f"/* {comment} */\nstatic const float {name}[{v.shape[0]}] = {{\n    "
+            f"{_array(v)}\n}};")
+
+
+_TANH_DEF = """
+/* tanh from one expf: exact at the limits (expf overflow gives 1 - 0, underflow -1) and
+ * within a few float32 ulps elsewhere, so only expf is needed from the maths library. */
+static float nfq_tanh(float x)
+{
+    return 1.0f - 2.0f / (1.0f + expf(2.0f * x));
+}
+"""
+
+
+def fingerprint(policy: FoldedPolicy) -> str:
+    """First 16 hex digits of the SHA-256 of the float32 weights, as written to C and ONNX."""
+    h = hashlib.sha256()
+    for arr in (policy.w_state, policy.bias_per_action, *(x for wb in policy.rest for x in wb),
+                policy.action_values):
+        h.update(np.ascontiguousarray(arr, dtype=np.float32).tobytes())
+    return h.hexdigest()[:16]
+
+
+def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
+               version: str = "") -> dict[str, str]:
+    """Source text of ``NAME.h``, ``NAME.c`` and ``NAME_host_test.c`` for a folded policy."""
+    uname = name.upper()
+    sizes = policy.layer_sizes
+    h0 = sizes[0]
+    weights = [
+        _matrix("w_state", policy.w_state.astype(np.float32),
+                "first layer on the state (I, U, E, speed), folded with the input scaling"),
+        _matrix("bias_per_action", policy.bias_per_action.astype(np.float32),
+                "first layer bias for each action: the dU input folded in"),
+    ]
+    decls: list[str] = []
+    body: list[str] = []
+    ind = " " * 8
+    if policy.rest:
+        decls.append(f"    float h0[{h0}];")
+        body += [f"{ind}for (j = 0; j < {h0}; ++j) {{",
+                 f"{ind}    h0[j] = nfq_tanh(base[j] + bias_per_action[a][j]);",
+                 f"{ind}}}"]
+    else:
+        body.append(f"{ind}z = base[0] + bias_per_action[a][0];")
+    for i, (w, b) in enumerate(policy.rest, start=1):
+        last = i == len(policy.rest)
+        n_out, n_in = w.shape
+        if last:
+            weights.append(_vector("w_out", w[0].astype(np.float32), "output unit weights"))
+            weights.append(f"static const float b_out = {c_float(b[0])};")
+            body += [f"{ind}z = b_out;",
+                     f"{ind}for (k = 0; k < {n_in}; ++k) {{",
+                     f"{ind}    z += w_out[k] * h{i - 1}[k];",
+                     f"{ind}}}"]
+        else:
+            weights.append(_matrix(f"w{i}", w.astype(np.float32), f"hidden layer {i} weights"))
+            weights.append(_vector(f"b{i}", b.astype(np.float32), f"hidden layer {i} bias"))
+            decls.append(f"    float h{i}[{n_out}];")
+            body += [f"{ind}for (j = 0; j < {n_out}; ++j) {{",
+                     f"{ind}    float s = b{i}[j];",
+                     f"{ind}    for (k = 0; k < {n_in}; ++k) {{",
+                     f"{ind}        s += w{i}[j][k] * h{i - 1}[k];",
+                     f"{ind}    }}",
+                     f"{ind}    h{i}[j] = nfq_tanh(s);",
+                     f"{ind}}}"]
+    ts = c_float(policy.target_scale)
+    if policy.output == "sigmoid":
+        q_expr = f"(1.0f / (1.0f + expf(-z))) / {ts}"
+    else:
+        q_expr = f"z / {ts}"
+    layout = "\n".join(
+        f" *   [{i}] {nm:8s} {un}" for i, (nm, un) in enumerate(
+            zip(STATE_NAMES, STATE_UNITS, strict=True)))
+    acts = ", ".join(f"[{i}] {v:+g}" for i, v in enumerate(policy.action_values))
+    summary = "-".join(map(str, [4, *sizes])) + " (state inputs, tanh hidden units, " + (
+        f"{policy.output} output)")
+    subs = {
+        "name": name, "UNAME": uname, "version": version, "n_actions": policy.n_actions,
+        "u_min": f"{policy.u_min:g}", "u_max": f"{policy.u_max:g}",
+        "u_min_c": c_float(policy.u_min), "u_max_c": c_float(policy.u_max),
+        "state_layout": layout, "action_list": acts, "layer_summary": summary,
+        "fingerprint": fingerprint(policy),
+        "action_values": ", ".join(c_float(v) for v in policy.action_values),
+        "weights": "\n\n".join(weights), "h0": h0, "declarations": "\n".join(decls),
+        "body": "\n".join(body), "q_expr": q_expr,
+        "tanh_def": _TANH_DEF if policy.rest else "",
+    }
+    return {
+        f"{name}.h": _template("policy.h.in").substitute(subs),
+        f"{name}.c": _template("policy.c.in").substitute(subs),
+        f"{name}_host_test.c": _template("host_test.c.in").substitute(subs),
+    }
+
+
+def export_c(controller: NFQController, out_dir: Path, name: str = "nfq_policy") -> list[Path]:
+    """Write ``NAME.h``, ``NAME.c`` (the firmware part) and ``NAME_host_test.c`` to OUT_DIR.
+
+    The firmware part needs only <math.h>, uses float32 and no dynamic memory; see the
+    generated header for units, the state layout and the ``NAME_step`` call. Returns the
+    paths written.
+    """
+    from nfqdrive import __version__
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for fname, text in generate_c(fold(controller), name, __version__).items():
+        path = out_dir / fname
+        tmp = path.with_name(f".{fname}.tmp")
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+        paths.append(path)
+    return paths
+
+
+def build_host_test(out_dir: Path, name: str = "nfq_policy", *, cc: str = "gcc",
+                    cflags: tuple[str, ...] = STRICT_CFLAGS) -> Path:
+    """Compile ``NAME.c`` + ``NAME_host_test.c`` in OUT_DIR into ``OUT_DIR/NAME_host_test``.
+
+    Raises RuntimeError with the compiler's output if compilation fails (or warns: the
+    default flags include -Werror).
+    """
+    if shutil.which(cc) is None:
+        raise RuntimeError(f"C compiler {cc!r} not found")
+    out_dir = Path(out_dir)
+    exe = out_dir / f"{name}_host_test"
+    cmd = [cc, *cflags, f"{name}.c", f"{name}_host_test.c", "-lm", "-o", exe.name]
+    proc = subprocess.run(cmd, cwd=out_dir, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stdout}{proc.stderr}")
+    return exe

@@ -1,0 +1,228 @@
+"""Standalone NFQ speed controller written by ``nfqdrive export --format numpy``: NumPy only.
+
+This file and the controller file beside it (same name, ``.npz``) are all a host needs; it
+does not import nfqdrive or PyTorch. Usage::
+
+    import nfq_policy
+
+    policy = nfq_policy.load()           # reads nfq_policy.npz next to this file
+    policy.reset(0.0)                    # integrated output U at the start (normalised)
+    while running:
+        u = policy.step(current, speed, target)   # A, rad/s, rad/s -> amplifier input u
+        send_to_amplifier(u)                      # normalised PWM duty in [u_min, u_max]
+
+Each ``step`` forms the state s = (I [A], U [normalised], E = target - speed [rad/s],
+speed [rad/s]), picks the action a = argmin_a Q(s, a) (ties: the lowest index) and returns
+U <- clip(U + dU[a], u_min, u_max). The decisions are those of nfqdrive's NFQController
+for the same file (the network is evaluated in float64, as there).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: The controller file format this loader reads (nfqdrive's QFunction file, version 1, with
+#: an integrating speed controller in its metadata). Other formats and versions are refused.
+FORMAT_NAME = "nfqdrive.qfunction"
+FORMAT_VERSION = 1
+CONTROLLER_KIND = "nfq-integrating-speed"
+CONTROLLER_VERSION = 1
+
+#: State columns in order, with units.
+STATE_NAMES = ("current", "u", "error", "speed")
+STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
+
+# (s, a, c) with act(p) = a * tanh(s * p) + c: the sigmoid is 0.5 * tanh(p / 2) + 0.5 exactly.
+_TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
+
+
+class PolicyFileError(ValueError):
+    """The controller file is unreadable, of another format or version, or inconsistent."""
+
+
+class Policy:
+    """The greedy integrating speed controller of one controller file, for one motor.
+
+    Attributes:
+        action_values: dU of each action (normalised amplifier input per cycle).
+        u_min, u_max: Limits of the integrated output U (normalised).
+        u: The integrated output U (normalised), the controller's only state.
+        last_action: Action index chosen by the last ``step`` (-1 before the first).
+        task: The task configuration stored in the file (band in rad/s, ...).
+    """
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], activations: list[str],
+                 action_values: np.ndarray, input_offset: np.ndarray, input_scale: np.ndarray,
+                 target_scale: float, task: dict[str, Any]) -> None:
+        self.action_values = np.asarray(action_values, dtype=np.float64).reshape(-1)
+        self.u_min = float(task["u_min"])
+        self.u_max = float(task["u_max"])
+        self.task = dict(task)
+        self.target_scale = float(target_scale)
+        self.output = activations[-1]
+        # Fold input scaling, the action input and the sigmoid's 0.5 factors into the weights,
+        # so the state part of the first layer is computed once per decision, not per action.
+        gain = np.asarray(input_scale, dtype=np.float64)
+        shift = -np.asarray(input_offset, dtype=np.float64) * gain
+        folded = []
+        for i, ((w, b), act) in enumerate(zip(layers, activations, strict=True)):
+            last = i == len(layers) - 1
+            s = 1.0 if last else _TANH_FORM[act][0]
+            folded.append((np.ascontiguousarray((s * w * gain[None, :]).T), s * (w @ shift + b)))
+            if not last:
+                _, a, c = _TANH_FORM[act]
+                gain = np.full(w.shape[0], a)
+                shift = np.full(w.shape[0], c)
+        w0t, b0 = folded[0]
+        self._w_state = np.ascontiguousarray(w0t[:4])  # (4, h1)
+        self._bias = b0[None, :] + self.action_values[:, None] @ w0t[4:]  # (n_actions, h1)
+        self._rest = folded[1:]
+        self._du = [float(v) for v in self.action_values]
+        self._state = np.zeros(4)
+        self.u = 0.0
+        self.last_action = -1
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions."""
+        return len(self._du)
+
+    def _z(self, states: np.ndarray) -> np.ndarray:
+        h = (states @ self._w_state)[..., None, :] + self._bias
+        for w, b in self._rest:
+            np.tanh(h, out=h)
+            h = h @ w
+            h += b
+        return h[..., 0]
+
+    def _check(self, states: Any) -> np.ndarray:
+        x = np.asarray(states, dtype=np.float64)
+        if x.ndim not in (1, 2) or x.shape[-1] != 4:
+            raise ValueError(f"states must have shape (N, 4) or (4,), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("states contain NaN or inf")
+        return x
+
+    def q_values(self, states: Any) -> np.ndarray:
+        """Q(s, a) in cost units (lower is better), shape (N, n_actions) for states (N, 4)
+        laid out as (I [A], U, E [rad/s], speed [rad/s])."""
+        z = self._z(self._check(states))
+        if self.output == "sigmoid":
+            z = 0.5 * np.tanh(0.5 * z) + 0.5
+        return z / self.target_scale
+
+    def greedy(self, states: Any) -> np.ndarray:
+        """argmin_a Q(s, a) for states (N, 4), shape (N,); ties go to the lowest index."""
+        # The output unit is increasing, so its pre-activation orders the actions as Q does.
+        return np.argmin(self._z(self._check(states)), axis=-1)
+
+    def reset(self, u0: float = 0.0) -> None:
+        """Start with integrated output U = u0 (normalised, clipped to [u_min, u_max])."""
+        if not math.isfinite(u0):
+            raise ValueError(f"u0 must be finite, got {u0}")
+        self.u = min(max(float(u0), self.u_min), self.u_max)
+        self.last_action = -1
+
+    def step(self, current: float, speed: float, target: float) -> float:
+        """One control cycle: measured current (A), measured speed (rad/s) and target speed
+        (rad/s) in, the next amplifier input u = U (normalised) out."""
+        if not (math.isfinite(current) and math.isfinite(speed) and math.isfinite(target)):
+            raise ValueError(f"non-finite reading: current={current}, speed={speed}, "
+                             f"target={target}")
+        s = self._state
+        s[0] = current
+        s[1] = self.u
+        s[2] = target - speed
+        s[3] = speed
+        h = s @ self._w_state + self._bias
+        for w, b in self._rest:
+            np.tanh(h, out=h)
+            h = h @ w
+            h += b
+        a = int(h.argmin())
+        self.last_action = a
+        self.u = min(max(self.u + self._du[a], self.u_min), self.u_max)
+        return self.u
+
+
+def load(path: str | os.PathLike[str] | None = None) -> Policy:
+    """Read a controller file (default: the ``.npz`` beside this module, same name).
+
+    Raises PolicyFileError (a ValueError) naming the problem for a corrupt or truncated file,
+    another format or format version, or a file without an integrating speed controller.
+    """
+    path = Path(__file__).with_suffix(".npz") if path is None else Path(path)
+    if not path.is_file():
+        raise PolicyFileError(f"controller file {path} does not exist or is not a file")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise PolicyFileError(f"cannot read controller file {path}: {exc}") from exc
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+            header = json.loads(str(z["header"][()]))
+            arrays = {name: np.asarray(z[name]) for name in z.files if name != "header"}
+    except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, TypeError) as exc:
+        raise PolicyFileError(
+            f"{path} is not a readable controller file (corrupt, truncated or not an nfqdrive "
+            f".npz): {exc}") from exc
+    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+        found = header.get("format") if isinstance(header, dict) else type(header).__name__
+        raise PolicyFileError(f"{path} is not an nfqdrive controller file (format {found!r})")
+    if header.get("version") != FORMAT_VERSION:
+        raise PolicyFileError(
+            f"{path} is file format version {header.get('version')!r}; this loader reads "
+            f"version {FORMAT_VERSION}")
+    info = (header.get("metadata") or {}).get("controller")
+    if not isinstance(info, dict) or info.get("kind") != CONTROLLER_KIND:
+        raise PolicyFileError(f"{path} holds a Q-function but no NFQ speed controller")
+    if info.get("version") != CONTROLLER_VERSION:
+        raise PolicyFileError(
+            f"{path} is controller version {info.get('version')!r}; this loader reads "
+            f"version {CONTROLLER_VERSION}")
+    try:
+        acts = [str(a) for a in header["activations"]]
+        layers = [(np.asarray(arrays[f"W{i}"], dtype=np.float64),
+                   np.asarray(arrays[f"b{i}"], dtype=np.float64).reshape(-1))
+                  for i in range(len(acts))]
+        action_values = np.asarray(arrays["action_values"], dtype=np.float64)
+        offset = np.asarray(arrays["input_offset"], dtype=np.float64).reshape(-1)
+        scale = np.asarray(arrays["input_scale"], dtype=np.float64).reshape(-1)
+        _validate(layers, acts, action_values, offset, scale, header["target_scale"])
+        return Policy(layers, acts, action_values, offset, scale, float(header["target_scale"]),
+                      info["task"])
+    except (KeyError, ValueError, TypeError) as exc:
+        raise PolicyFileError(f"{path}: inconsistent controller file: {exc}") from exc
+
+
+def _validate(layers: list[tuple[np.ndarray, np.ndarray]], acts: list[str],
+              action_values: np.ndarray, offset: np.ndarray, scale: np.ndarray,
+              target_scale: Any) -> None:
+    if not layers:
+        raise ValueError("no layers")
+    n_in = 5
+    for i, (w, b) in enumerate(layers):
+        if w.ndim != 2 or w.shape[1] != n_in or b.shape != (w.shape[0],):
+            raise ValueError(f"layer {i}: shapes W {w.shape}, b {b.shape} do not chain")
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise ValueError(f"layer {i}: weights contain NaN or inf")
+        n_in = w.shape[0]
+    if n_in != 1:
+        raise ValueError("the last layer must have one output unit")
+    if any(a not in _TANH_FORM for a in acts[:-1]) or acts[-1] not in ("sigmoid", "linear"):
+        raise ValueError(f"unsupported activations {acts}")
+    if action_values.ndim not in (1, 2) or action_values.size != action_values.shape[0]:
+        raise ValueError(f"need one action input, action_values has shape {action_values.shape}")
+    if offset.shape != (5,) or scale.shape != (5,):
+        raise ValueError("input_offset and input_scale must have 5 entries (4 state + dU)")
+    if not (isinstance(target_scale, int | float) and math.isfinite(target_scale)
+            and target_scale > 0):
+        raise ValueError(f"target_scale must be finite and > 0, got {target_scale!r}")
