@@ -42,6 +42,7 @@ from nfqdrive.export import (
 )
 from nfqdrive.export.c_export import MCU_CFLAGS, STRICT_CFLAGS
 from nfqdrive.export.commands import register
+from nfqdrive.export.network import fingerprint
 from nfqdrive.nfq.qfunction import FORMAT_NAME, FORMAT_VERSION, QFunction
 from nfqdrive.plants import Reading
 
@@ -327,6 +328,7 @@ def test_onnx_parity(controller, states, tmp_path):
     meta = {p.key: p.value for p in model.metadata_props}
     assert json.loads(meta["action_values"]) == pytest.approx(list(controller.task.action_values))
     assert float(meta["u_min"]) == controller.task.config.u_min
+    assert meta["weights_fingerprint"] == fingerprint(fold(controller))
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     q, a, du = sess.run(None, {"state": states.astype(np.float32)})
     assert q.shape == (N_STATES, controller.task.n_actions) and a.dtype == np.int64
@@ -361,6 +363,7 @@ def test_c_sources_are_self_contained(tmp_path):
     # No mutable arrays at file scope: all that changes lives in the caller's struct.
     assert not re.search(r"^(static\s+)?float\s+\w+\s*\[", source, re.M)
     assert "static const float w_state" in source and "left_wheel_step" in header
+    assert fingerprint(fold(_make("untrained"))) in header
     for unit in ("A", "rad/s", "normalised"):
         assert unit in header
     # The firmware part stays clean under the stricter MCU warnings too.

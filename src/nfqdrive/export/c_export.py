@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import subprocess
 from importlib import resources
@@ -13,7 +12,7 @@ import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
-from nfqdrive.export.network import FoldedPolicy, fold
+from nfqdrive.export.network import FoldedPolicy, fingerprint, fold
 
 #: Flags the generated code is tested with (and must stay warning-free under).
 STRICT_CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-O2")
@@ -55,6 +54,14 @@ def _vector(name: str, v: np.ndarray, comment: str) -> str:
             f"{_array(v)}\n}};")
 
 
+# What each state column is, beside nfqdrive's names and units (task.STATE_NAMES/UNITS).
+_STATE_MEANING = (
+    "measured armature current I",
+    "integrated output U before this cycle's step (the struct's u)",
+    "speed error E = target - speed",
+    "measured wheel speed",
+)
+
 _TANH_DEF = """
 /* tanh from one expf: exact at the limits (expf overflow gives 1 - 0, underflow -1) and
  * within a few float32 ulps elsewhere, so only expf is needed from the maths library. */
@@ -65,13 +72,6 @@ static float nfq_tanh(float x)
 """
 
 
-def fingerprint(policy: FoldedPolicy) -> str:
-    """First 16 hex digits of the SHA-256 of the float32 weights, as written to C and ONNX."""
-    h = hashlib.sha256()
-    for arr in (policy.w_state, policy.bias_per_action, *(x for wb in policy.rest for x in wb),
-                policy.action_values):
-        h.update(np.ascontiguousarray(arr, dtype=np.float32).tobytes())
-    return h.hexdigest()[:16]
 
 
 def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
@@ -123,8 +123,8 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
     else:
         q_expr = f"z / {ts}"
     layout = "\n".join(
-        f" *   [{i}] {nm:8s} {un}" for i, (nm, un) in enumerate(
-            zip(STATE_NAMES, STATE_UNITS, strict=True)))
+        f" *   [{i}] {nm:8s} {un:10s} {what}" for i, (nm, un, what) in enumerate(
+            zip(STATE_NAMES, STATE_UNITS, _STATE_MEANING, strict=True)))
     acts = ", ".join(f"[{i}] {v:+g}" for i, v in enumerate(policy.action_values))
     summary = "-".join(map(str, [4, *sizes])) + " (state inputs, tanh hidden units, " + (
         f"{policy.output} output)")

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
-from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
+from nfqdrive.control.task import STATE_NAMES
 
 # (s, a, c) with act(p) = a * tanh(s * p) + c: the sigmoid is 0.5 * tanh(p / 2) + 0.5 exactly.
 _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
@@ -139,9 +140,10 @@ def fold(controller: NFQController) -> FoldedPolicy:
     )
 
 
-def state_layout() -> str:
-    """One line per state column: index, name, unit (for generated files' comments)."""
-    return "\n".join(
-        f"[{i}] {name} ({unit})" for i, (name, unit) in enumerate(
-            zip(STATE_NAMES, STATE_UNITS, strict=True))
-    )
+def fingerprint(policy: FoldedPolicy) -> str:
+    """First 16 hex digits of the SHA-256 of the float32 weights, as written to C and ONNX."""
+    h = hashlib.sha256()
+    for arr in (policy.w_state, policy.bias_per_action, *(x for wb in policy.rest for x in wb),
+                policy.action_values):
+        h.update(np.ascontiguousarray(arr, dtype=np.float32).tobytes())
+    return h.hexdigest()[:16]

@@ -10,7 +10,7 @@ import numpy as np
 
 from nfqdrive.control.nfq_controller import CONTROLLER_KIND, CONTROLLER_VERSION, NFQController
 from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
-from nfqdrive.export.network import FoldedPolicy, fold
+from nfqdrive.export.network import FoldedPolicy, fingerprint, fold
 
 #: Opset 17 / IR 8 (ONNX 1.12, 2022): every op used here exists there unchanged, and runtimes
 #: from onnxruntime 1.13 on (and most embedded runtimes) load it.
@@ -95,6 +95,7 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
         "u_min": repr(policy.u_min),
         "u_max": repr(policy.u_max),
         "task": json.dumps(policy.task),
+        "weights_fingerprint": fingerprint(policy),
     }
     helper.set_model_props(model, meta)
     onnx.checker.check_model(model, full_check=True)
