@@ -184,8 +184,10 @@ def emlearn_row(ctl: NFQController, work: Path, n: int, repeats: int) -> dict | 
                              "strict.o"], cwd=work, capture_output=True, text=True)
     subprocess.run(["gcc", "-O2", "-I", inc, "eml_model.c", "-lm", "-o", "eml_bench"],
                    cwd=work, check=True, capture_output=True)
-    subprocess.run(["gcc", "-O2", "-I", inc, "-c", "eml_model.c", "-o", "eml.o"], cwd=work,
-                   check=True, capture_output=True)
+    # Size of the network alone (no benchmark main), as for nfq_policy.o.
+    (work / "eml_net_only.c").write_text("#include <stdlib.h>\n" + code)
+    subprocess.run(["gcc", "-O2", "-I", inc, "-c", "eml_net_only.c", "-o", "eml.o"],
+                   cwd=work, check=True, capture_output=True)
     size = subprocess.run(["size", "eml.o"], cwd=work, capture_output=True, text=True,
                           check=True).stdout.splitlines()[1].split()
 
