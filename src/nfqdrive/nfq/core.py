@@ -7,8 +7,9 @@ variants, written for speed on the paper's workload (300 epochs x 22 500 pattern
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ def fit(
     goal_states: np.ndarray | None = None,
     progress: bool = False,
     callback: Callback | None = None,
+    threads: int | None = 1,
 ) -> QFunction:
     """Run ``iterations`` NFQ iterations on a fixed set of transitions; return Q_N.
 
@@ -53,6 +55,11 @@ def fit(
         callback: Called as ``callback(iteration, train_error)`` after every iteration;
             ``train_error`` is the mean squared error of the network output against the
             scaled, clipped targets after the last epoch (network units).
+        threads: PyTorch intra-op threads while training (restored afterwards); ``None``
+            keeps ``torch.get_num_threads()``. The default 1 is never much slower and is
+            robust: on a busy machine every multi-threaded op waits for a descheduled
+            OpenMP thread, which made 2 threads 10-70x slower than 1 in our measurements.
+            The trained weights do not depend on it.
 
     Returns:
         The final Q-function; ``q.metadata["fit"]`` records the iteration count and errors.
@@ -90,7 +97,8 @@ def fit(
         target_scale = config.target_scale
     sizes = [inputs.shape[1], *config.hidden, 1]
     activations = [config.activation] * len(config.hidden) + [config.output_activation]
-    trainer = RpropTrainer((inputs - offset) * scale, sizes, activations, config)
+    trainer = RpropTrainer((inputs - offset) * scale, sizes, activations, config,
+                           threads=threads)
 
     def as_q(layers: list[tuple[np.ndarray, np.ndarray]]) -> QFunction:
         return QFunction(layers, activations, av, input_offset=offset, input_scale=scale,
@@ -184,7 +192,12 @@ class RpropTrainer:
         sizes: Sequence[int],
         activations: Sequence[str],
         config: NFQConfig,
+        threads: int | None = 1,
     ) -> None:
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
+                                    or threads < 1):
+            raise ValueError(f"threads must be None or an int >= 1, got {threads!r}")
+        self.threads = threads
         self.config = config
         dtype = {"float32": torch.float32, "float64": torch.float64}[config.dtype]
         self.np_dtype = np.float32 if dtype == torch.float32 else np.float64
@@ -287,12 +300,21 @@ class RpropTrainer:
 
         Returns the trained layers (float64) and the final mean squared error.
         """
+        with _torch_threads(self.threads):
+            return self._train(layers, targets, epochs)
+
+    def _train(
+        self,
+        layers: Sequence[tuple[np.ndarray, np.ndarray]],
+        targets: np.ndarray,
+        epochs: int,
+    ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
         cfg = self.config
         if targets.shape != (self.n,):
             raise ValueError(f"targets must have shape ({self.n},), got {targets.shape}")
         for view, (w, b) in zip(self.w, layers, strict=True):
-            view[:, :-1] = torch.from_numpy(np.asarray(w, dtype=self.np_dtype))
-            view[:, -1] = torch.from_numpy(np.asarray(b, dtype=self.np_dtype))
+            view[:, :-1] = torch.from_numpy(np.array(w, dtype=self.np_dtype))
+            view[:, -1] = torch.from_numpy(np.array(b, dtype=self.np_dtype))
         self.neg_targets[0, : self.n] = torch.from_numpy(-targets.astype(self.np_dtype))
 
         # Rprop state restarts with every pattern set, as in Rprop_training(P) of fig. 3.
@@ -336,6 +358,19 @@ class RpropTrainer:
             for w in self.w
         ]
         return trained, error
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    old = torch.get_num_threads()
+    if n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 # --- input checks ---------------------------------------------------------------------------
