@@ -429,3 +429,21 @@ def test_run_pid_experiment_writes_figure_report_and_metrics(tmp_path):
             controllers["pid_per_load"][load]["steps_outside_band"] / bound)
     report = (out / "report.md").read_text()
     assert "## Where PID wins" in report and "pid_integrating_per_load" in report
+
+
+def test_register_adds_the_pid_command():
+    typer = pytest.importorskip("typer")
+    from typer.testing import CliRunner
+
+    from nfqdrive.experiments.pid import register
+
+    app = typer.Typer()
+    register(app)
+
+    @app.command()
+    def other() -> None:  # a second command keeps typer from collapsing the group
+        """Placeholder."""
+
+    result = CliRunner().invoke(app, ["pid", "--help"])
+    assert result.exit_code == 0, result.output
+    assert "--out" in result.output and "--seed" in result.output and "--nfq" in result.output

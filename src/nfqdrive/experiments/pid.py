@@ -27,8 +27,10 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import typer
 from scipy import optimize
 
 from nfqdrive.control.base import SpeedController
@@ -686,7 +688,7 @@ def run_pid_experiment(
     Returns:
         The content of ``metrics.json``.
     """
-    from nfqdrive.evaluation.bound import bound_for_tasks
+    from nfqdrive.evaluation.bound import bang_bang_steps, bound_for_tasks
     from nfqdrive.evaluation.rollout import rollout
     from nfqdrive.evaluation.tasks import make_task_set, sequence_task
 
@@ -747,7 +749,15 @@ def run_pid_experiment(
             run = rollout(factory(load, seq), seq, params=params, seed=seed)
             fig9_runs[name][load] = run
             fig9[name][load] = _sequence_figures(run, task.band, seq_bound)
-        fig9["bound"][load] = {"steps_outside_band": seq_bound}
+        # the physical limit on the second set point: u = -1 from the first one's steady state
+        second = sequence_task(load, [FIG9_SET_POINTS[1]], FIG9_CYCLES_EACH, params=params,
+                               initial_speed=FIG9_SET_POINTS[0])
+        reach = float(bang_bang_steps(second, task.band, params)[0])
+        fig9["bound"][load] = {
+            "steps_outside_band": seq_bound,
+            "bang_bang_reach_second_s": (reach * params.cycle_time if math.isfinite(reach)
+                                         else None),
+        }
     _plot_fig9(out_dir / "fig9.png", fig9_runs, task.band)
 
     result = {
@@ -829,26 +839,51 @@ def where_pid_wins(result: dict, section: str = "controllers") -> list[str]:
 
 
 def fig9_statements(result: dict) -> list[str]:
-    """Does the paper's fig. 9 story (a linear PID overshoots -28 rad/s and is slow on -82)
-    hold here, for the jointly tuned PID against the learned controller?"""
+    """The paper's fig. 9 story (a linear PID overshoots -28 rad/s and is slow on -82) checked
+    for the jointly tuned PID, against the learned controller and the full-voltage limit."""
     fig9 = result["fig9"]["controllers"]
+    band = result["setup"]["band_rad_s"]
     lines = []
     for load in result["setup"]["loads"]:
         pid, nfq = fig9["pid_joint"][load], fig9["nfq"][load]
+        limit = fig9["bound"][load].get("bang_bang_reach_second_s")
         reach_pid, reach_nfq = pid["time_to_reach_second_s"], nfq["time_to_reach_second_s"]
-        slower = (reach_pid is None and reach_nfq is not None) or (
-            reach_pid is not None and reach_nfq is not None and reach_pid > reach_nfq)
-        band = result["setup"]["band_rad_s"]
-        holds = pid["overshoot_first"] >= band and slower
+        if reach_nfq is None:
+            slower = "NFQ never reaches it"
+        elif reach_pid is None or reach_pid > reach_nfq:
+            slower = "slower than NFQ"
+        else:
+            slower = "not slower than NFQ"
+        overshoot = "past the band" if pid["overshoot_first"] >= band else "within the band"
         lines.append(
             f"Load {load}: pid_joint overshoots -28 rad/s by {pid['overshoot_first']:.1f} rad/s "
-            f"(NFQ {nfq['overshoot_first']:.1f}) and reaches -82 rad/s after "
-            f"{_fmt(reach_pid)} s (NFQ {_fmt(reach_nfq)} s); cycles outside the band "
+            f"({overshoot}; NFQ {nfq['overshoot_first']:.1f}) and reaches -82 rad/s "
+            f"{_fmt(reach_pid)} s after the change ({slower}: NFQ {_fmt(reach_nfq)} s; "
+            f"u = -1 at once: {_fmt(limit)} s); cycles outside the band "
             f"{pid['steps_outside_band']} vs NFQ {nfq['steps_outside_band']} (bound "
-            f"{fig9['bound'][load]['steps_outside_band']}). The paper's story (an overshoot "
-            f"past the band on the first set point, slower than NFQ on the second) "
-            f"{'holds' if holds else 'does not hold'} here."
+            f"{fig9['bound'][load]['steps_outside_band']})."
         )
+    return lines
+
+
+def bound_statements(result: dict, section: str = "controllers") -> list[str]:
+    """Sentences placing each PID baseline against the integrating-action bound."""
+    metrics = result[section]
+    loads = result["setup"]["loads"]
+    lines = []
+    for name in _pid_names(result):
+        ratios = {load: metrics[name][load]["optimality_ratio"] for load in loads}
+        near = [ld for ld, r in ratios.items() if r is not None and r <= 1.05]
+        text = ", ".join(f"{ld} {_fmt(r)}" for ld, r in ratios.items())
+        line = f"{name}: optimality ratio {text}"
+        if near:
+            line += f"; at the bound (<= 1.05) on {', '.join(near)}"
+        if not result["setup"]["variants"][name]["integrating"]:
+            below = [ld for ld, r in ratios.items() if r is not None and r < 1.0]
+            if below:
+                line += (f"; below 1 on {', '.join(below)} because it sets u directly, "
+                         "free of the integrating actuator's 0.3-per-cycle rate limit")
+        lines.append(line + ".")
     return lines
 
 
@@ -912,11 +947,13 @@ def render_report(result: dict) -> str:
                        f"{f['overshoot_first']:.1f} | {_fmt(f['time_to_reach_second_s'])} | "
                        f"{f['steady_state_error_second']:.2f} |")
     for load in loads:
-        out.append(f"| bound | {load} | {fig9['bound'][load]['steps_outside_band']} | - | - "
-                   "| - |")
+        limit = _fmt(fig9["bound"][load].get("bang_bang_reach_second_s"))
+        out.append(f"| bound | {load} | {fig9['bound'][load]['steps_outside_band']} | - | "
+                   f"{limit} (u = -1 at once) | - |")
     out += ["", *[f"- {line}" for line in fig9_statements(result)]]
     out += ["", "## Where PID wins", ""]
     out += [f"- {line}" for line in where_pid_wins(result)]
+    out += [f"- {line}" for line in bound_statements(result)]
     if result.get("held_out"):
         out += ["", "Held out:", ""]
         out += [f"- {line}" for line in where_pid_wins(result, "held_out")]
@@ -939,3 +976,35 @@ def _metrics_table(metrics: dict, loads: Sequence[str], setup: dict) -> list[str
             cells.append(cell)
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return rows
+
+
+# ------------------------------------------------------------------ command line
+def register(app: typer.Typer) -> None:
+    """Add ``pid`` to a typer ``app`` (``nfqdrive pid --out DIR [--seed N]``)."""
+
+    def pid(
+        out: Annotated[Path, typer.Option("--out", help="Output directory (created).")] = Path(
+            "runs/pid"),
+        seed: Annotated[int, typer.Option("--seed", help="Seed of every random draw.")] = 0,
+        nfq: Annotated[Path | None, typer.Option(
+            "--nfq", exists=True, dir_okay=False,
+            help="NFQ controller file (.npz); default: learn one (60 episodes).")] = None,
+        tasks_per_load: Annotated[int, typer.Option(
+            min=1, help="Tasks per load condition (tuning and evaluation set).")] = 20,
+        budget: Annotated[int, typer.Option(
+            min=2, help="Candidate gain sets per tuning run (differential evolution).")] = 1200,
+        held_out: Annotated[bool, typer.Option(
+            help="Also evaluate on fresh task sets (seed + 1).")] = True,
+    ) -> None:
+        """Paper fig. 9 and the PID baseline: PID gains tuned by differential evolution on the
+        evaluation task sets (one set for all loads, and one per load; u direct and restricted
+        to the integrating actions), compared with an NFQ controller and the bound. Writes
+        OUT/fig9.png, OUT/report.md, OUT/metrics.json and OUT/pid_gains.json (reused while
+        the set-up is unchanged)."""
+        result = run_pid_experiment(out, seed=seed, nfq=nfq, tasks_per_load=tasks_per_load,
+                                    tuning_budget=budget, held_out=held_out,
+                                    progress=typer.echo)
+        for line in where_pid_wins(result):
+            typer.echo(line)
+
+    app.command("pid")(pid)
