@@ -17,6 +17,7 @@ from nfqdrive.plants import Reading
 from nfqdrive.runtime import (
     LIMIT,
     OVERRUN,
+    REALIGNED,
     WATCHDOG,
     ZEROED,
     LoopConfig,
@@ -98,8 +99,11 @@ def test_runs_the_schedule_records_every_cycle_and_stops_at_zero():
     assert result.ok and result.stop_reason == "completed"
     assert result.cycles == 10 and seen == list(range(10))
     assert ctl.calls == 10 and len(ctl.resets) == 1 and not ctl.resets[0].any()
-    # absolute deadlines: exactly one period apart, whatever the work took
-    np.testing.assert_allclose(np.diff(result.deadline), PERIOD, rtol=0, atol=1e-9)
+    # absolute deadlines on one grid: a period apart, whatever the work took (a stalled
+    # machine may skip whole periods; then the cycle says so)
+    gaps = np.diff(result.deadline) / PERIOD
+    np.testing.assert_allclose(gaps, np.round(gaps), rtol=0, atol=1e-6)
+    assert np.all(gaps[(result.flags[1:] & REALIGNED) == 0] < 1.5) and np.all(gaps > 0.5)
     assert np.all(result.start >= result.deadline)
     np.testing.assert_array_equal(result.target[5], [20.0, -20.0])
     # the reading the controller saw at cycle k came back from step k-1
@@ -133,8 +137,8 @@ def test_late_cycles_hold_the_last_output_and_are_counted():
     assert over.sum() + result.missed_slots >= len(slow)
     # held cycles resend the previous output and never consult the controller
     idx = np.flatnonzero(over & ~zeroed)
-    assert np.all(idx > 0)
-    np.testing.assert_array_equal(result.u[idx], result.u[idx - 1])
+    before = np.vstack([np.zeros((1, 1)), result.u])[idx]  # the output held before cycle 0 is 0
+    np.testing.assert_array_equal(result.u[idx], before)
     assert ctl.calls == result.cycles - np.count_nonzero(over | zeroed)
     assert result.timing().overruns == over.sum()
 

@@ -74,7 +74,7 @@ class LoopConfig:
     """Abort after this many overruns (or missed slots) in a row."""
     watchdog_timeout: float | None = None
     """Longest a ``plant.step`` may take, s, before its reading counts as missing; ``None``:
-    one period."""
+    one period. Paced runs only (a ``TimeoutError`` from the plant trips it always)."""
     max_consecutive_watchdog: int = 10
     """Abort after this many watchdog trips in a row."""
     speed_limit: float | None = None
@@ -393,6 +393,8 @@ def run_loop(
     paced = cfg.paced
     tol = cfg.overrun_tolerance if cfg.overrun_tolerance is not None else 0.5 * period
     wd_timeout = cfg.watchdog_timeout if cfg.watchdog_timeout is not None else period
+    if not paced:
+        wd_timeout = math.inf  # wall time means nothing to a simulator run flat out
     spin = cfg.spin
 
     # Preallocated records: the cycle writes into them and allocates nothing of its own.
