@@ -281,12 +281,18 @@ class SerialPlant:
             self._ser = serial.serial_for_url(port, baudrate=baudrate, timeout=0,
                                               write_timeout=self.timeout, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
+            # absent, unplugged, or held by another process (ports are opened exclusively)
             raise DeviceLost(f"cannot open {port}: {exc}") from exc
         try:
             self._fd: int | None = self._ser.fileno()
         except (AttributeError, OSError, NotImplementedError):
             self._fd = None
-        self.board = self._handshake()
+        try:
+            self.board = self._handshake()
+        except SerialPlantError:
+            self._closed = True
+            self._ser.close()
+            raise
         if n_motors is not None and n_motors != self.board.channels:
             self.close()
             raise HandshakeError(

@@ -13,6 +13,7 @@ from nfqdrive.runtime.loop import (
     schedule,
 )
 from nfqdrive.runtime.realtime import RealtimeState, enter_realtime, leave_realtime
+from nfqdrive.runtime.recording import TransitionRecorder, save_result
 
 __all__ = [
     "LIMIT",
@@ -24,8 +25,10 @@ __all__ = [
     "LoopResult",
     "RealtimeState",
     "TimingReport",
+    "TransitionRecorder",
     "enter_realtime",
     "leave_realtime",
     "run_loop",
+    "save_result",
     "schedule",
 ]
