@@ -465,7 +465,9 @@ def load_or_tune(
     key = {
         "tuning": config.to_dict(),
         "params": dataclasses.asdict(params),
-        "task": task.to_dict(),
+        # only what the PID's objective and actuator depend on (not the learner's settings)
+        "task": {"band": task.band, "action_values": list(task.action_values),
+                 "u_min": task.u_min, "u_max": task.u_max},
         "seed": seed,
         "tasks": {load: {"n": ts.n_tasks, "cycles": ts.cycles, "name": ts.name,
                          "targets": ts.targets[:, 0].round(6).tolist()}
@@ -828,8 +830,11 @@ def where_pid_wins(result: dict, section: str = "controllers") -> list[str]:
         if better:
             listed = ", ".join(f"{name} ({steps})" for name, steps in
                                sorted(better, key=lambda item: item[1]))
+            worse = [name for name in _pid_names(result)
+                     if metrics[name][load]["steps_outside_band"] > nfq]
+            tail = f"; NFQ beats {', '.join(worse)}" if worse else ""
             lines.append(f"On {where}, PID wins: {listed} spend fewer cycles outside the "
-                         f"band than NFQ ({nfq}).")
+                         f"band than NFQ ({nfq}){tail}.")
         else:
             best = min(_pid_names(result), key=lambda n: metrics[n][load]["steps_outside_band"])
             lines.append(f"On {where}, NFQ ({nfq} cycles outside the band) beats every PID "
