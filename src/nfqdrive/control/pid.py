@@ -3,7 +3,10 @@
 The baseline the learned controller is judged against (``notes/evaluation.md``, "Baselines,
 fairly"). One :class:`PID` drives ``n`` motors at once, with one gain set or one per motor, at
 the plant's cycle time, through the same call protocol as the NFQ controller
-(:class:`~nfqdrive.control.base.SpeedController`).
+(:class:`~nfqdrive.control.base.SpeedController`). The law reads like simple-pid's ``PID``
+(integrate, clamp, derivative on the measurement), but on arrays: simple-pid is one scalar
+controller per instance (wall-clock dt by default) with no derivative filter, feedforward or
+rate-limited actuator, and a Python loop over 1 000 instances would cost more than the plant.
 
 Per motor and cycle k (reading y_k in rad/s, target r_k in rad/s, cycle time T in s)::
 
