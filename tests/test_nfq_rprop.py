@@ -129,7 +129,12 @@ def problem(sizes, seed=0, n=12):
 @pytest.mark.parametrize("variant", ["rprop+", "rprop-", "irprop+", "irprop-"])
 @pytest.mark.parametrize(
     ("hidden", "acts"),
-    [((4,), ["sigmoid", "sigmoid"]), ((3, 3), ["tanh", "tanh", "linear"])],
+    [
+        ((4,), ["sigmoid", "sigmoid"]),
+        ((3, 3), ["tanh", "tanh", "linear"]),
+        ((3, 4, 2), ["sigmoid"] * 4),
+        ((), ["sigmoid"]),
+    ],
 )
 def test_trainer_matches_reference_epoch_by_epoch(variant, hidden, acts):
     sizes = [3, *hidden, 1]

@@ -167,24 +167,36 @@ class RpropTrainer:
     """Full-batch MLP training with Rprop on one fixed input matrix (a pattern set's inputs).
 
     Built once per ``fit`` (the inputs never change between NFQ iterations); ``train`` takes
-    initial weights and targets and runs the epochs. Why it is fast (see
-    ``benchmarks/bench_nfq.py`` for the numbers):
+    initial weights and targets and runs the epochs. Why it is fast (numbers in
+    ``benchmarks/bench_nfq.py``):
 
     - feature-major buffers (units x patterns), preallocated, every op writes ``out=``;
-    - biases folded into the weight matrices through a constant row of ones in each
-      activation buffer, so a layer is one matmul and one in-place activation;
-    - no autograd: the backward pass is written out, the activation derivatives use torch's
-      fused ``sigmoid_backward``/``tanh_backward`` kernels;
-    - weight gradients (sums over 22 500 patterns, tiny outputs) are split into 16 chunks
-      and computed as one batched matmul plus a sum: ~3x faster than one long-K matmul;
+    - biases folded into the matmuls through a constant row of ones in each input buffer;
+    - no autograd: the backward pass is written out with torch's fused ``tanh_backward``;
+    - hidden units run in tanh form: a sigmoid unit keeps u = tanh(z / 2) (sigmoid(z) =
+      (1 + u) / 2), whose affine part is folded into the next layer's weights each epoch
+      (``_effective_weights``). tanh is faster than sigmoid in torch and saturates to
+      exactly +-1, where sigmoid's outputs (and deltas) become subnormal floats that slow
+      every later op down ~10-100x;
+    - the single output unit's weights are folded into the tiny matrices too, so its deltas
+      reach the last hidden layer without an outer-product pass;
+    - weight gradients (sums over all patterns into tiny matrices) are split into 16 chunks
+      on big pattern sets and computed as one batched matmul plus a sum (2 threads: 46 us
+      against 145 us for one long-K matmul);
     - all parameters live in one flat vector, so the Rprop update is a handful of NumPy ops
-      on ~200 numbers that share memory with the torch tensors.
+      on ~200 numbers.
 
-    The MSE's constant factor 2/N is left out of the gradient: Rprop only uses its sign.
+    Gradients are exact up to one positive factor per layer (the MSE's 2/N, sigmoid's 1/4):
+    Rprop only uses their signs, so the weights follow textbook Rprop exactly
+    (``tests/test_nfq_rprop.py``).
     """
 
     _CHUNKS = 16
     _MIN_CHUNK = 512  # below 16 chunks of this size one plain matmul is as fast
+
+    # Per hidden activation: (s, alpha, beta) with u = tanh(s * z) and output h = alpha * u
+    # + beta: sigmoid(z) = 0.5 * tanh(z / 2) + 0.5.
+    _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
 
     def __init__(
         self,
@@ -204,48 +216,64 @@ class RpropTrainer:
         n, n_in = inputs.shape
         if n_in != sizes[0] or sizes[-1] != 1:
             raise ValueError(f"inputs of width {n_in} do not fit layer sizes {list(sizes)}")
+        if len(activations) != len(sizes) - 1 or activations[-1] not in ("sigmoid", "linear"):
+            raise ValueError(f"activations {list(activations)} do not fit sizes {list(sizes)}")
         self.n = n
         self.sizes = list(sizes)
         self.activations = list(activations)
+        self.n_layers = n_layers = len(sizes) - 1
         chunks = self._CHUNKS if n >= self._CHUNKS * self._MIN_CHUNK else 1
         self.chunks = chunks
         n_pad = -(-n // chunks) * chunks  # padded columns carry a zero error (mask)
-        self.n_pad = n_pad
-        n_layers = len(sizes) - 1
 
-        # a[l]: input to layer l, (sizes[l] + 1, n_pad), last row ones (bias input)
-        self.a = []
-        for width in sizes[:-1]:
-            buf = torch.zeros(width + 1, n_pad, dtype=dtype)
+        def buffer(rows: int) -> torch.Tensor:
+            return torch.zeros(rows, n_pad, dtype=dtype)
+
+        # a[l]: layer l's input, (sizes[l] + 1, n_pad): the net inputs x (l = 0) or the tanh
+        # form u of hidden layer l - 1, then a row of ones (the bias input).
+        self.a = [buffer(width + 1) for width in sizes[:-1]]
+        for buf, width in zip(self.a, sizes[:-1], strict=True):
             buf[width] = 1.0
-            self.a.append(buf)
         self.a[0][: sizes[0], :n] = torch.from_numpy(np.ascontiguousarray(inputs.T)).to(dtype)
-        self.y = torch.zeros(1, n_pad, dtype=dtype)
-        self.err = torch.zeros(1, n_pad, dtype=dtype)
-        self.mask = torch.zeros(1, n_pad, dtype=dtype)
+        self.u = [buf[:-1] for buf in self.a[1:]]  # the hidden layers' outputs
+        self.y = buffer(1)
+        self.err = buffer(1)
+        self.mask = buffer(1)
         self.mask[0, :n] = 1.0
-        self.neg_targets = torch.zeros(1, n_pad, dtype=dtype)
-        # delta[l]: dE/dz of layer l's units; the output layer's delta lives in self.err
-        self.delta = [torch.zeros(w, n_pad, dtype=dtype) for w in sizes[1:-1]] + [self.err]
+        self.neg_targets = buffer(1)
+        # delta[l]: dE/dz of hidden layer l up to a positive factor
+        self.delta = [buffer(w) for w in sizes[1:-1]]
+
+        # h_{l-1} = alpha[l] * a[l] + beta[l] is what layer l's weights multiply.
+        self.alpha = [1.0] + [self._TANH_FORM[a][1] for a in activations[:-1]]
+        self.beta = [0.0] + [self._TANH_FORM[a][2] for a in activations[:-1]]
+        self.s = [self._TANH_FORM[a][0] for a in activations[:-1]] + [1.0]
 
         shapes = [(sizes[l + 1], sizes[l] + 1) for l in range(n_layers)]
         n_params = sum(r * c for r, c in shapes)
-        self.params = torch.zeros(n_params, dtype=dtype)
-        self.grads = torch.zeros(n_params, dtype=dtype)
-        self.w, self.g, self.partial = [], [], []
+        self.p_np = np.zeros(n_params, dtype=self.np_dtype)  # [W_l | b_l] flattened, all l
+        self.g_np = np.zeros(n_params, dtype=self.np_dtype)
+        self.w, self.g, self.m, self.m_np, self.gaug, self.gaug_np, self.partial = (
+            [], [], [], [], [], [], [])
         offset = 0
         for r, c in shapes:
-            self.w.append(self.params[offset : offset + r * c].view(r, c))
-            self.g.append(self.grads[offset : offset + r * c].view(r, c))
+            self.w.append(self.p_np[offset : offset + r * c].reshape(r, c))
+            self.g.append(self.g_np[offset : offset + r * c].reshape(r, c))
+            m = torch.zeros(r, c, dtype=dtype)  # effective weights on [a; 1], see above
+            self.m.append(m)
+            self.m_np.append(m.numpy())
+            gaug = torch.zeros(r, c, dtype=dtype)  # dE/d(effective weights) up to a factor
+            self.gaug.append(gaug)
+            self.gaug_np.append(gaug.numpy())
             self.partial.append(torch.zeros(chunks, r, c, dtype=dtype))
             offset += r * c
-        self.p_np = self.params.numpy()
-        self.g_np = self.grads.numpy()
-
-        self.pre = [self.a[l + 1][: sizes[l + 1]] for l in range(n_layers - 1)] + [self.y]
+        # back[l - 1] carries deltas from hidden layer l down to hidden layer l - 1: W_l's
+        # transpose without the bias column, refreshed from the weights every epoch.
+        self.back_np = [np.zeros((sizes[l], sizes[l + 1]), self.np_dtype)
+                        for l in range(1, n_layers - 1)]
+        self.back = [torch.from_numpy(b) for b in self.back_np]
         self.chunked_a = [self._k_view(a) for a in self.a]
-        self.chunked_delta = [self._d_view(d) for d in self.delta]
-        self.w_back = [w[:, :-1].t() for w in self.w]  # W without bias column, transposed
+        self.chunked_d = [self._d_view(d) for d in self.delta] + [self._d_view(self.err)]
 
     def _k_view(self, a: torch.Tensor) -> torch.Tensor:
         # (rows, n_pad) -> (chunks, n_pad / chunks, rows): chunk c's columns, transposed
@@ -256,14 +284,25 @@ class RpropTrainer:
         return d.view(d.shape[0], self.chunks, -1).transpose(0, 1)
 
     # --- the network --------------------------------------------------------------------
+    def _effective_weights(self) -> None:
+        # Layer l computes s * z_l = s * (W h + b) with h = alpha * a + beta, so it multiplies
+        # its input buffer [a; 1] by s * [alpha * W | b + beta * W 1].
+        for l in range(self.n_layers):
+            w, m, s = self.w[l], self.m_np[l], self.s[l]
+            np.multiply(w[:, :-1], s * self.alpha[l], out=m[:, :-1])
+            m[:, -1] = s * (w[:, -1] + self.beta[l] * w[:, :-1].sum(axis=1))
+        for l in range(1, self.n_layers - 1):
+            self.back_np[l - 1][...] = self.w[l][:, :-1].T
+        if self.n_layers > 2:  # the last hidden layer's deltas are w_out[i] * P (below)
+            self.back_np[-1] *= self.w[-1][0, :-1][None, :]
+
     def _forward(self) -> None:
-        for l, act in enumerate(self.activations):
-            out = self.pre[l]
-            torch.mm(self.w[l], self.a[l], out=out)
-            if act == "sigmoid":
-                torch.sigmoid_(out)
-            elif act == "tanh":
-                torch.tanh_(out)
+        for l in range(self.n_layers - 1):
+            torch.mm(self.m[l], self.a[l], out=self.u[l])
+            torch.tanh_(self.u[l])
+        torch.mm(self.m[-1], self.a[-1], out=self.y)
+        if self.activations[-1] == "sigmoid":
+            torch.sigmoid_(self.y)
         # err = (y - target) on real patterns, 0 on the padding
         torch.addcmul(self.neg_targets, self.y, self.mask, out=self.err)
 
@@ -271,23 +310,38 @@ class RpropTrainer:
         e = self.err.view(-1)
         return float(torch.dot(e, e))
 
+    def _weight_gradient(self, l: int, d: torch.Tensor) -> None:
+        if self.chunks == 1:
+            torch.mm(d, self.a[l].t(), out=self.gaug[l])
+        else:
+            torch.bmm(self.chunked_d[l], self.chunked_a[l], out=self.partial[l])
+            torch.sum(self.partial[l], 0, out=self.gaug[l])
+
     def _backward(self) -> None:
-        for l in range(len(self.activations) - 1, -1, -1):
-            d, act = self.delta[l], self.activations[l]
-            if act == "sigmoid":
-                torch.ops.aten.sigmoid_backward.grad_input(d, self.pre[l], grad_input=d)
-            elif act == "tanh":
-                torch.ops.aten.tanh_backward.grad_input(d, self.pre[l], grad_input=d)
-            if self.chunks == 1:
-                torch.mm(d, self.a[l].t(), out=self.g[l])
-            else:
-                torch.bmm(self.chunked_delta[l], self.chunked_a[l], out=self.partial[l])
-                torch.sum(self.partial[l], 0, out=self.g[l])
+        top = self.n_layers - 1
+        d = self.err  # dE/dy, then dE/dz of the output unit
+        if self.activations[-1] == "sigmoid":
+            torch.ops.aten.sigmoid_backward.grad_input(d, self.y, grad_input=d)
+        self._weight_gradient(top, d)
+        for l in range(top - 1, -1, -1):
+            # P = (1 - u^2) times the delta from above; for the last hidden layer that delta
+            # is w_out[i] * d (an outer product), whose w_out factor is folded into the tiny
+            # matrices (back[l - 1] and the gradient's rows) instead of a full pass.
+            above = d.expand(self.sizes[l + 1], -1) if l == top - 1 else self.delta[l]
+            torch.ops.aten.tanh_backward.grad_input(above, self.u[l], grad_input=self.delta[l])
+            d = self.delta[l]
+            self._weight_gradient(l, d)
             if l > 0:
-                if d.shape[0] == 1:  # from the single output unit: an outer product
-                    torch.mul(self.w_back[l], d, out=self.delta[l - 1])
-                else:
-                    torch.mm(self.w_back[l], d, out=self.delta[l - 1])
+                torch.mm(self.back[l - 1], d, out=self.delta[l - 1])
+        # Map dE/d(effective weights) back onto [W_l | b_l] (dropping positive factors).
+        for l in range(self.n_layers):
+            gaug, g = self.gaug_np[l], self.g[l]
+            if l == top - 1:
+                gaug *= self.w[-1][0, :-1][:, None]
+            np.multiply(gaug[:, :-1], self.alpha[l], out=g[:, :-1])
+            if self.beta[l]:
+                g[:, :-1] += self.beta[l] * gaug[:, -1:]
+            g[:, -1] = gaug[:, -1]
 
     # --- Rprop_training(P) ----------------------------------------------------------------
     def train(
@@ -313,8 +367,8 @@ class RpropTrainer:
         if targets.shape != (self.n,):
             raise ValueError(f"targets must have shape ({self.n},), got {targets.shape}")
         for view, (w, b) in zip(self.w, layers, strict=True):
-            view[:, :-1] = torch.from_numpy(np.array(w, dtype=self.np_dtype))
-            view[:, -1] = torch.from_numpy(np.array(b, dtype=self.np_dtype))
+            view[:, :-1] = w
+            view[:, -1] = b
         self.neg_targets[0, : self.n] = torch.from_numpy(-targets.astype(self.np_dtype))
 
         # Rprop state restarts with every pattern set, as in Rprop_training(P) of fig. 3.
@@ -328,6 +382,7 @@ class RpropTrainer:
         zero_after_change = variant != "rprop-"
         err_prev = math.inf
         for _ in range(epochs):
+            self._effective_weights()
             self._forward()
             err = self._sum_squared_error() if variant == "irprop+" else 0.0
             self._backward()
@@ -351,12 +406,10 @@ class RpropTrainer:
             else:
                 p -= np.sign(g) * step
             g_prev[:] = g
+        self._effective_weights()
         self._forward()
         error = self._sum_squared_error() / self.n
-        trained = [
-            (w[:, :-1].numpy().astype(np.float64), w[:, -1].numpy().astype(np.float64))
-            for w in self.w
-        ]
+        trained = [(w[:, :-1].astype(np.float64), w[:, -1].astype(np.float64)) for w in self.w]
         return trained, error
 
 

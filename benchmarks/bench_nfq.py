@@ -1,0 +1,299 @@
+"""Speed of one NFQ iteration (300 full-batch Rprop epochs, 22 500 patterns, 5-10-10-1 sigmoid).
+
+Run: ``.venv/bin/python -m benchmarks.bench_nfq`` (``--explore`` adds the alternatives below,
+``--reps N`` repetitions, best and median reported). Run it on a quiet machine: on a busy one
+every multi-threaded torch op waits for a descheduled OpenMP thread and all figures blow up.
+
+In one process, on the same patterns and the same initial weights:
+
+1. reference: ``nn.Sequential`` eager + ``torch.optim.Rprop(lr=0.1, etas=(0.5, 1.2),
+   step_sizes=(1e-6, 50))`` (iRprop-), full batch, MSE, float32, torch's default threads;
+2. nfqdrive: ``RpropTrainer.train`` (iRprop-, float32), the path ``fit`` uses.
+
+Both must end at the same training error (within 1 %). Also reported: peak memory, the
+target computation (min over 7 actions for 22 500 next states, NumPy QFunction) and the
+single-state greedy decision latency of the NumPy QFunction (the 33 ms control loop's call).
+
+What was tried for the training path (measured with ``--explore``; seconds per iteration on
+this 2-core Xeon, quiet machine, reference = 0.70-0.88 s):
+
+- kept: feature-major buffers, biases folded into the matmuls, no autograd, fused
+  ``sigmoid_backward``, one flat parameter vector with a NumPy Rprop update;
+- kept: weight gradients as 16-chunk batched matmul + sum (two threads: long-K ``mm`` with
+  a transposed operand took 145 us per call, the chunked form 46 us);
+- threads: see the table; 2 threads are faster on an idle machine, 1 thread is robust on
+  a busy one (measured 0.32 s vs 22 s for 4 000 patterns under load), so ``fit`` uses 1
+  by default;
+- lost: float64 (elementwise passes twice the bytes), plain NumPy (one thread, unfused
+  temporaries), torch.compile of the reference step (compiles for tens of seconds, then
+  only ~10 % faster: the notes measured 0.63 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import time
+import tracemalloc
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from nfqdrive.nfq import NFQConfig, QFunction, RpropTrainer
+from nfqdrive.nfq.core import init_layers
+
+N_PATTERNS = 22_500
+EPOCHS = 300
+SIZES = [5, 10, 10, 1]
+ACTIONS = np.array([-0.3, -0.1, -0.01, 0.0, 0.01, 0.1, 0.3])
+
+
+def workload(seed: int = 0) -> tuple[np.ndarray, np.ndarray, list]:
+    """Standardised (state, action value) inputs, targets in the paper's range, init weights."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(N_PATTERNS, SIZES[0]))
+    # Targets like the paper's: step cost 0.01 plus a discounted remainder, clipped.
+    t = np.clip(0.01 + 0.95 * rng.uniform(0, 0.2, N_PATTERNS) * (x[:, 2] ** 2 > 0.1), 0.005,
+                0.995)
+    return x, t, init_layers(SIZES, 0.5, rng)
+
+
+def reference(x: np.ndarray, t: np.ndarray, layers: list) -> Callable[[], float]:
+    xt = torch.from_numpy(x.astype(np.float32))
+    tt = torch.from_numpy(t.astype(np.float32))[:, None]
+
+    def run() -> float:
+        net = torch.nn.Sequential(
+            torch.nn.Linear(5, 10), torch.nn.Sigmoid(), torch.nn.Linear(10, 10),
+            torch.nn.Sigmoid(), torch.nn.Linear(10, 1), torch.nn.Sigmoid(),
+        )
+        with torch.no_grad():
+            for lin, (w, b) in zip(net[::2], layers, strict=True):
+                lin.weight.copy_(torch.from_numpy(w))
+                lin.bias.copy_(torch.from_numpy(b))
+        opt = torch.optim.Rprop(net.parameters(), lr=0.1, etas=(0.5, 1.2),
+                                step_sizes=(1e-6, 50))
+        loss_fn = torch.nn.MSELoss()
+        for _ in range(EPOCHS):
+            opt.zero_grad()
+            loss = loss_fn(net(xt), tt)
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            return float(loss_fn(net(xt), tt))
+
+    return run
+
+
+def nfqdrive_path(x: np.ndarray, t: np.ndarray, layers: list, *, threads: int | None = None,
+                  dtype: str = "float32", chunked: bool = True) -> Callable[[], float]:
+    trainer = RpropTrainer(x, SIZES, ["sigmoid"] * 3, NFQConfig(dtype=dtype), threads=threads)
+    if not chunked:
+        trainer = _unchunked(x, dtype, threads)
+
+    def run() -> float:
+        return trainer.train(layers, t, EPOCHS)[1]
+
+    return run
+
+
+def _unchunked(x: np.ndarray, dtype: str, threads: int | None) -> RpropTrainer:
+    old = RpropTrainer._MIN_CHUNK
+    RpropTrainer._MIN_CHUNK = 10**9
+    try:
+        return RpropTrainer(x, SIZES, ["sigmoid"] * 3, NFQConfig(dtype=dtype), threads=threads)
+    finally:
+        RpropTrainer._MIN_CHUNK = old
+
+
+def numpy_path(x: np.ndarray, t: np.ndarray, layers: list) -> Callable[[], float]:
+    """A plain hand-written NumPy trainer (feature-major, float32, iRprop-) for comparison."""
+    xa = np.vstack([x.T, np.ones((1, len(x)))]).astype(np.float32)
+    tt = t.astype(np.float32)
+
+    def run() -> float:
+        ws = [np.hstack([w, b[:, None]]).astype(np.float32) for w, b in layers]
+        steps = [np.full_like(w, 0.1) for w in ws]
+        prev = [np.zeros_like(w) for w in ws]
+        for _ in range(EPOCHS + 1):
+            h1 = 1 / (1 + np.exp(-(ws[0] @ xa)))
+            h1a = np.vstack([h1, np.ones((1, h1.shape[1]), np.float32)])
+            h2 = 1 / (1 + np.exp(-(ws[1] @ h1a)))
+            h2a = np.vstack([h2, np.ones((1, h2.shape[1]), np.float32)])
+            y = 1 / (1 + np.exp(-(ws[2] @ h2a)))
+            e = y[0] - tt
+            if _ == EPOCHS:
+                return float(e @ e / len(e))
+            d3 = (e * y[0] * (1 - y[0]))[None, :]
+            d2 = (ws[2][:, :-1].T @ d3) * h2 * (1 - h2)
+            d1 = (ws[1][:, :-1].T @ d2) * h1 * (1 - h1)
+            grads = [d1 @ xa.T, d2 @ h1a.T, d3 @ h2a.T]
+            for w, g, s, p in zip(ws, grads, steps, prev, strict=True):
+                prod = g * p
+                s[prod > 0] *= 1.2
+                s[prod < 0] *= 0.5
+                np.clip(s, 1e-6, 50, out=s)
+                g[prod < 0] = 0
+                w -= np.sign(g) * s
+                p[...] = g
+        raise AssertionError
+
+    return run
+
+
+def compiled_reference(x: np.ndarray, t: np.ndarray, layers: list) -> Callable[[], float]:
+    """The reference with its model and step under torch.compile (compile time excluded)."""
+    xt = torch.from_numpy(x.astype(np.float32))
+    tt = torch.from_numpy(t.astype(np.float32))[:, None]
+    net = torch.nn.Sequential(
+        torch.nn.Linear(5, 10), torch.nn.Sigmoid(), torch.nn.Linear(10, 10),
+        torch.nn.Sigmoid(), torch.nn.Linear(10, 1), torch.nn.Sigmoid(),
+    )
+    opt = torch.optim.Rprop(net.parameters(), lr=0.1, etas=(0.5, 1.2), step_sizes=(1e-6, 50))
+    loss_fn = torch.nn.MSELoss()
+
+    @torch.compile
+    def step() -> torch.Tensor:
+        opt.zero_grad()
+        loss = loss_fn(net(xt), tt)
+        loss.backward()
+        opt.step()
+        return loss
+
+    def reset() -> None:
+        with torch.no_grad():
+            for lin, (w, b) in zip(net[::2], layers, strict=True):
+                lin.weight.copy_(torch.from_numpy(w))
+                lin.bias.copy_(torch.from_numpy(b))
+        opt.state.clear()
+
+    reset()
+    t0 = time.perf_counter()
+    step()
+    step()
+    print(f"  (torch.compile warm-up {time.perf_counter() - t0:.1f} s)")
+
+    def run() -> float:
+        reset()
+        for _ in range(EPOCHS):
+            step()
+        with torch.no_grad():
+            return float(loss_fn(net(xt), tt))
+
+    return run
+
+
+def timed(runs: dict[str, Callable[[], float]], reps: int) -> dict[str, tuple[list, float]]:
+    """Interleave repetitions so a load spike hits every variant alike."""
+    out: dict[str, tuple[list, float]] = {k: ([], 0.0) for k in runs}
+    for run in runs.values():  # warm-up (thread pools, first-touch allocation)
+        run()
+    for _ in range(reps):
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            err = run()
+            out[name][0].append(time.perf_counter() - t0)
+            out[name] = (out[name][0], err)
+    return out
+
+
+def peak_memory(run: Callable[[], float]) -> tuple[float, float]:
+    """(tracemalloc peak of Python allocations, process max RSS) in MB."""
+    tracemalloc.start()
+    run()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return peak / 2**20, rss
+
+
+def target_time(layers: list, reps: int = 20) -> float:
+    q = QFunction(layers, ["sigmoid"] * 3, ACTIONS)
+    s = np.random.default_rng(1).normal(size=(N_PATTERNS, 4))
+    q(s)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        q(s).min(axis=1)
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def greedy_latency(layers: list, calls: int = 20_000) -> tuple[float, float]:
+    q = QFunction(layers, ["sigmoid"] * 3, ACTIONS)
+    s = np.array([0.5, 0.1, -2.0, 30.0])
+    for _ in range(1000):
+        q.greedy(s)
+    times = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        q.greedy(s)
+        times[i] = time.perf_counter() - t0
+    return float(np.median(times)), float(np.percentile(times, 99))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=5)
+    parser.add_argument("--explore", action="store_true", help="also time the alternatives")
+    args = parser.parse_args()
+    x, t, layers = workload()
+    threads = torch.get_num_threads()
+    runs: dict[str, Callable[[], float]] = {
+        f"reference (torch eager + optim.Rprop, {threads} threads)": reference(x, t, layers),
+        "nfqdrive RpropTrainer (1 thread, fit's default)": nfqdrive_path(x, t, layers,
+                                                                          threads=1),
+        f"nfqdrive RpropTrainer ({threads} threads)": nfqdrive_path(x, t, layers,
+                                                                     threads=threads),
+    }
+    if args.explore:
+        runs["nfqdrive float64, 1 thread"] = nfqdrive_path(x, t, layers, threads=1,
+                                                           dtype="float64")
+        runs[f"nfqdrive unchunked gradients, {threads} threads"] = nfqdrive_path(
+            x, t, layers, threads=threads, chunked=False)
+        runs["nfqdrive unchunked gradients, 1 thread"] = nfqdrive_path(
+            x, t, layers, threads=1, chunked=False)
+        runs["hand-written NumPy"] = numpy_path(x, t, layers)
+        runs["reference under torch.compile"] = compiled_reference(x, t, layers)
+    results = timed(runs, args.reps)
+
+    ref_name = next(iter(runs))
+    ref_best = min(results[ref_name][0])
+    ref_err = results[ref_name][1]
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"one NFQ iteration: {EPOCHS} epochs x {N_PATTERNS} patterns, 5-10-10-1 "
+                        f"(best / median of {args.reps})")
+    for col in ("path", "best s", "median s", "speed-up (best)", "final MSE", "vs ref MSE"):
+        table.add_column(col, justify="left" if col == "path" else "right")
+    for name, (times, err) in results.items():
+        table.add_row(name, f"{min(times):.3f}", f"{statistics.median(times):.3f}",
+                      f"{ref_best / min(times):.2f}x", f"{err:.6f}",
+                      f"{100 * (err - ref_err) / ref_err:+.2f} %")
+    console = Console()
+    console.print(table)
+
+    ours = list(runs)[1]
+    py_ours, rss_ours = peak_memory(runs[ours])
+    py_ref, rss_ref = peak_memory(runs[ref_name])
+    console.print(f"peak Python allocations (tracemalloc): nfqdrive {py_ours:.1f} MB, "
+                  f"reference {py_ref:.1f} MB; process max RSS after both: {rss_ref:.0f} MB")
+    trainer = RpropTrainer(x, SIZES, ["sigmoid"] * 3, NFQConfig())
+    buffers = sum(b.numel() * b.element_size() for b in
+                  [*trainer.a, trainer.y, trainer.err, trainer.mask, trainer.neg_targets,
+                   *trainer.delta[:-1], *trainer.partial])
+    console.print(f"nfqdrive training buffers: {buffers / 2**20:.1f} MB (allocated once per fit)")
+    console.print(f"targets (min over 7 actions, {N_PATTERNS} next states, NumPy QFunction): "
+                  f"{1e3 * target_time(layers):.1f} ms")
+    median, p99 = greedy_latency(layers)
+    console.print(f"single-state greedy decision (NumPy QFunction): median {1e6 * median:.1f} us, "
+                  f"99th percentile {1e6 * p99:.1f} us")
+    ok = abs(results[ours][1] - ref_err) <= 0.01 * ref_err
+    console.print(f"training errors agree within 1 %: {'yes' if ok else 'NO'}")
+
+
+if __name__ == "__main__":
+    main()
