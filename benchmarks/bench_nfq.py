@@ -209,16 +209,24 @@ def peak_memory(run: Callable[[], float]) -> tuple[float, float]:
     return peak / 2**20, rss
 
 
-def target_time(layers: list, reps: int = 20) -> float:
+def target_time(layers: list, reps: int = 20) -> tuple[float, float]:
+    """Seconds for min_b Q(s', b) over 22 500 next states: (fit's torch path, NumPy QFunction)."""
     q = QFunction(layers, ["sigmoid"] * 3, ACTIONS)
     s = np.random.default_rng(1).normal(size=(N_PATTERNS, 4))
-    q(s)
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        q(s).min(axis=1)
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    x = np.hstack([np.repeat(s, len(ACTIONS), axis=0), np.tile(ACTIONS[:, None], (len(s), 1))])
+    ev = RpropTrainer(x, SIZES, ["sigmoid"] * 3, NFQConfig(), train=False)
+
+    def best(f: Callable[[], object]) -> float:
+        f()
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    return (best(lambda: ev.outputs(layers).reshape(-1, len(ACTIONS)).min(axis=1)),
+            best(lambda: q(s).min(axis=1)))
 
 
 def greedy_latency(layers: list, calls: int = 20_000) -> tuple[float, float]:
@@ -286,8 +294,9 @@ def main() -> None:
                   [*trainer.a, trainer.y, trainer.err, trainer.mask, trainer.neg_targets,
                    *trainer.delta[:-1], *trainer.partial])
     console.print(f"nfqdrive training buffers: {buffers / 2**20:.1f} MB (allocated once per fit)")
-    console.print(f"targets (min over 7 actions, {N_PATTERNS} next states, NumPy QFunction): "
-                  f"{1e3 * target_time(layers):.1f} ms")
+    torch_s, numpy_s = target_time(layers)
+    console.print(f"targets, min over 7 actions for {N_PATTERNS} next states: {1e3 * torch_s:.1f} "
+                  f"ms (fit's torch forward pass), {1e3 * numpy_s:.1f} ms (NumPy QFunction)")
     median, p99 = greedy_latency(layers)
     console.print(f"single-state greedy decision (NumPy QFunction): median {1e6 * median:.1f} us, "
                   f"99th percentile {1e6 * p99:.1f} us")

@@ -191,6 +191,24 @@ def test_fit_runs_the_paper_workload():
     assert q(s[:3]).shape == (3, 7)
 
 
+def test_torch_forward_pass_used_for_targets_agrees_with_the_numpy_qfunction():
+    from nfqdrive.nfq import RpropTrainer
+
+    t = chain_transitions()
+    q = fit(t, MOVES.astype(float), NFQConfig(discount=GAMMA, epochs=50), 2)
+    rng = np.random.default_rng(0)
+    states = rng.uniform(0, 1, size=(40, 1))
+    actions = rng.integers(3, size=40)
+    x = np.hstack([states, MOVES[actions, None]])
+    cfg = q.config
+    ev = RpropTrainer((x - q.input_offset) * q.input_scale, [2, 10, 10, 1], q.activations, cfg,
+                      train=False)
+    np.testing.assert_allclose(ev.outputs(q.layers) / q.target_scale,
+                               q(states)[np.arange(40), actions], atol=2e-6)
+    with pytest.raises(ValueError, match="train=False"):
+        ev.train(q.layers, np.zeros(40), 1)
+
+
 # --- errors ----------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("kwargs", "match"),

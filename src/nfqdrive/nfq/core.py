@@ -99,27 +99,34 @@ def fit(
     activations = [config.activation] * len(config.hidden) + [config.output_activation]
     trainer = RpropTrainer((inputs - offset) * scale, sizes, activations, config,
                            threads=threads)
+    # Q_k(s', b) for every next state and every action b: row n * n_actions + b. Evaluated
+    # by the same torch forward pass as training (float32: ~5x faster than the NumPy path).
+    n = len(transitions)
+    next_inputs = np.hstack([np.repeat(transitions.next_states, n_actions, axis=0),
+                             np.tile(av, (n, 1))])
+    evaluator = RpropTrainer((next_inputs - offset) * scale, sizes, activations, config,
+                             threads=threads, train=False)
 
-    def as_q(layers: list[tuple[np.ndarray, np.ndarray]]) -> QFunction:
-        return QFunction(layers, activations, av, input_offset=offset, input_scale=scale,
-                         target_scale=target_scale, config=config)
+    def min_q(layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        return evaluator.outputs(layers).reshape(n, n_actions).min(axis=1) / target_scale
 
     # --- init_MLP() -> Q_0 -------------------------------------------------------------------
     layers = warm_q.layers if warm_q is not None else init_layers(sizes, config.init_range, rng)
-    if q is not None:
-        q_k: QFunction | None = q
-    else:
-        q_k = as_q(layers) if config.initial_q == "network" else None  # None: Q_0 = 0
+    # Q_0: zero, the fresh network, or the given q (evaluated by itself when its scaling
+    # differs from this fit's, i.e. when re-initialising).
+    q_0_layers = layers if warm_q is not None or config.initial_q == "network" else None
 
     history = list(q.metadata.get("fit", {}).get("train_errors", [])) if q is not None else []
     bar = _Progress(iterations) if progress else None
     try:
         for k in range(iterations):
             # --- generate_pattern_set: target = c + gamma * min_b Q_k(s', b) ------------------
-            if q_k is None:
-                bootstrap = np.zeros(len(transitions))
+            if k == 0 and q is not None and warm_q is None:
+                bootstrap = q(transitions.next_states).min(axis=1)
+            elif k == 0 and q_0_layers is None:
+                bootstrap = np.zeros(n)
             else:
-                bootstrap = q_k(transitions.next_states).min(axis=1)
+                bootstrap = min_q(layers)
             # A terminal s' ends the task: its target is the transition's cost alone.
             bootstrap[transitions.terminal] = 0.0
             targets = transitions.costs + config.discount * bootstrap
@@ -131,7 +138,6 @@ def fit(
             if config.reinit_each_iteration and k > 0:
                 layers = init_layers(sizes, config.init_range, rng)
             layers, error = trainer.train(layers, net_targets, config.epochs)
-            q_k = as_q(layers)
             history.append(error)
             if callback is not None:
                 callback(k, error)
@@ -140,7 +146,8 @@ def fit(
     finally:
         if bar is not None:
             bar.close()
-    assert q_k is not None
+    q_k = QFunction(layers, activations, av, input_offset=offset, input_scale=scale,
+                    target_scale=target_scale, config=config)
     previous = q.metadata.get("fit", {}).get("iterations", 0) if q is not None else 0
     q_k.metadata["fit"] = {
         "iterations": int(previous) + iterations,
@@ -205,6 +212,8 @@ class RpropTrainer:
         activations: Sequence[str],
         config: NFQConfig,
         threads: int | None = 1,
+        *,
+        train: bool = True,
     ) -> None:
         if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int)
                                     or threads < 1):
@@ -241,8 +250,8 @@ class RpropTrainer:
         self.mask = buffer(1)
         self.mask[0, :n] = 1.0
         self.neg_targets = buffer(1)
-        # delta[l]: dE/dz of hidden layer l up to a positive factor
-        self.delta = [buffer(w) for w in sizes[1:-1]]
+        # delta[l]: dE/dz of hidden layer l up to a positive factor (only when training)
+        self.delta = [buffer(w) for w in sizes[1:-1]] if train else []
 
         # h_{l-1} = alpha[l] * a[l] + beta[l] is what layer l's weights multiply.
         self.alpha = [1.0] + [self._TANH_FORM[a][1] for a in activations[:-1]]
@@ -265,7 +274,8 @@ class RpropTrainer:
             gaug = torch.zeros(r, c, dtype=dtype)  # dE/d(effective weights) up to a factor
             self.gaug.append(gaug)
             self.gaug_np.append(gaug.numpy())
-            self.partial.append(torch.zeros(chunks, r, c, dtype=dtype))
+            if train:
+                self.partial.append(torch.zeros(chunks, r, c, dtype=dtype))
             offset += r * c
         # back[l - 1] carries deltas from hidden layer l down to hidden layer l - 1: W_l's
         # transpose without the bias column, refreshed from the weights every epoch.
@@ -274,6 +284,7 @@ class RpropTrainer:
         self.back = [torch.from_numpy(b) for b in self.back_np]
         self.chunked_a = [self._k_view(a) for a in self.a]
         self.chunked_d = [self._d_view(d) for d in self.delta] + [self._d_view(self.err)]
+        self._trains = train
 
     def _k_view(self, a: torch.Tensor) -> torch.Tensor:
         # (rows, n_pad) -> (chunks, n_pad / chunks, rows): chunk c's columns, transposed
@@ -343,6 +354,19 @@ class RpropTrainer:
                 g[:, :-1] += self.beta[l] * gaug[:, -1:]
             g[:, -1] = gaug[:, -1]
 
+    def outputs(self, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """The network's output for every input row with these weights, float64, (N,)."""
+        with _torch_threads(self.threads):
+            self._load(layers)
+            self._effective_weights()
+            self._forward()
+            return self.y[0, : self.n].numpy().astype(np.float64)
+
+    def _load(self, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        for view, (w, b) in zip(self.w, layers, strict=True):
+            view[:, :-1] = w
+            view[:, -1] = b
+
     # --- Rprop_training(P) ----------------------------------------------------------------
     def train(
         self,
@@ -364,11 +388,11 @@ class RpropTrainer:
         epochs: int,
     ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float]:
         cfg = self.config
+        if not self._trains:
+            raise ValueError("this RpropTrainer was built with train=False (outputs only)")
         if targets.shape != (self.n,):
             raise ValueError(f"targets must have shape ({self.n},), got {targets.shape}")
-        for view, (w, b) in zip(self.w, layers, strict=True):
-            view[:, :-1] = w
-            view[:, -1] = b
+        self._load(layers)
         self.neg_targets[0, : self.n] = torch.from_numpy(-targets.astype(self.np_dtype))
 
         # Rprop state restarts with every pattern set, as in Rprop_training(P) of fig. 3.
