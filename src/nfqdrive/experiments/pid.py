@@ -263,12 +263,6 @@ def rollout_copies(
                    plant.cycle_time)
 
 
-def subset_rollout(run: Rollout, index: np.ndarray) -> Rollout:
-    """The rows ``index`` of a rollout."""
-    return Rollout(run.speed[index], run.current[index], run.u[index], run.target[index],
-                   run.initial_u[index], run.cycle_time)
-
-
 # ------------------------------------------------------------------ tuning
 @dataclass
 class TuningResult:
