@@ -32,8 +32,10 @@ this 2-core Xeon, quiet machine, reference = 0.70-0.88 s):
 from __future__ import annotations
 
 import argparse
-import resource
+import os
 import statistics
+import subprocess
+import sys
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -199,14 +201,50 @@ def timed(runs: dict[str, Callable[[], float]], reps: int) -> dict[str, tuple[li
     return out
 
 
-def peak_memory(run: Callable[[], float]) -> tuple[float, float]:
-    """(tracemalloc peak of Python allocations, process max RSS) in MB."""
+def with_threads(n: int, run: Callable[[], float]) -> Callable[[], float]:
+    def wrapped() -> float:
+        old = torch.get_num_threads()
+        torch.set_num_threads(n)
+        try:
+            return run()
+        finally:
+            torch.set_num_threads(old)
+
+    return wrapped
+
+
+def _rss_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise KeyError(field)
+
+
+def peak_memory_child(which: str) -> None:
+    """Build and run one path once in this (fresh) process; print its peak RSS above the
+    RSS before it started (MB; Linux: the peak is reset through /proc/self/clear_refs) and
+    its peak traced Python allocations (MB)."""
+    x, t, layers = workload()
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")  # reset the peak-RSS mark to the current RSS
+    base = _rss_kb("VmRSS")
     tracemalloc.start()
-    run()
-    _, peak = tracemalloc.get_traced_memory()
+    if which == "reference":
+        reference(x, t, layers)()
+    else:
+        nfqdrive_path(x, t, layers, threads=1)()
+    _, py_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return peak / 2**20, rss
+    print(f"{(_rss_kb('VmHWM') - base) / 1024:.1f} {py_peak / 2**20:.1f}")
+
+
+def peak_memory(which: str) -> tuple[float, float]:
+    """(peak RSS growth, tracemalloc peak) in MB of one run of a path, in a fresh process."""
+    out = subprocess.run([sys.executable, "-m", "benchmarks.bench_nfq", "--memory-of", which],
+                         capture_output=True, text=True, check=True)
+    rss, py = out.stdout.split()
+    return float(rss), float(py)
 
 
 def target_time(layers: list, reps: int = 20) -> tuple[float, float]:
@@ -246,54 +284,57 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--explore", action="store_true", help="also time the alternatives")
+    parser.add_argument("--memory-of", choices=["reference", "nfqdrive"], help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.memory_of:
+        peak_memory_child(args.memory_of)
+        return
     x, t, layers = workload()
-    threads = torch.get_num_threads()
+    cores = torch.get_num_threads()
     runs: dict[str, Callable[[], float]] = {
-        f"reference (torch eager + optim.Rprop, {threads} threads)": reference(x, t, layers),
-        "nfqdrive RpropTrainer (1 thread, fit's default)": nfqdrive_path(x, t, layers,
-                                                                          threads=1),
-        f"nfqdrive RpropTrainer ({threads} threads)": nfqdrive_path(x, t, layers,
-                                                                     threads=threads),
+        f"reference: torch eager + optim.Rprop, {cores} threads (torch default)":
+            with_threads(cores, reference(x, t, layers)),
+        "reference: torch eager + optim.Rprop, 1 thread": with_threads(1, reference(x, t, layers)),
+        "nfqdrive RpropTrainer, 1 thread (fit's default)": nfqdrive_path(x, t, layers, threads=1),
+        f"nfqdrive RpropTrainer, {cores} threads": nfqdrive_path(x, t, layers, threads=cores),
     }
     if args.explore:
         runs["nfqdrive float64, 1 thread"] = nfqdrive_path(x, t, layers, threads=1,
                                                            dtype="float64")
-        runs[f"nfqdrive unchunked gradients, {threads} threads"] = nfqdrive_path(
-            x, t, layers, threads=threads, chunked=False)
+        runs[f"nfqdrive unchunked gradients, {cores} threads"] = nfqdrive_path(
+            x, t, layers, threads=cores, chunked=False)
         runs["nfqdrive unchunked gradients, 1 thread"] = nfqdrive_path(
             x, t, layers, threads=1, chunked=False)
-        runs["hand-written NumPy"] = numpy_path(x, t, layers)
-        runs["reference under torch.compile"] = compiled_reference(x, t, layers)
+        runs["hand-written NumPy (1 thread)"] = numpy_path(x, t, layers)
+        runs[f"reference under torch.compile, {cores} threads"] = with_threads(
+            cores, compiled_reference(x, t, layers))
     results = timed(runs, args.reps)
 
-    ref_name = next(iter(runs))
-    ref_best = min(results[ref_name][0])
-    ref_err = results[ref_name][1]
+    names = list(runs)
+    ref_best = min(min(results[names[0]][0]), min(results[names[1]][0]))
+    ref_err = results[names[0]][1]
+    ours = names[2]
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"one NFQ iteration: {EPOCHS} epochs x {N_PATTERNS} patterns, 5-10-10-1 "
-                        f"(best / median of {args.reps})")
-    for col in ("path", "best s", "median s", "speed-up (best)", "final MSE", "vs ref MSE"):
+    table = Table(title=f"one NFQ iteration: {EPOCHS} full-batch epochs x {N_PATTERNS} patterns, "
+                        f"5-10-10-1 sigmoid (best and median of {args.reps})")
+    for col in ("path", "best s", "median s", "vs best reference", "final MSE", "MSE vs ref"):
         table.add_column(col, justify="left" if col == "path" else "right")
     for name, (times, err) in results.items():
         table.add_row(name, f"{min(times):.3f}", f"{statistics.median(times):.3f}",
                       f"{ref_best / min(times):.2f}x", f"{err:.6f}",
                       f"{100 * (err - ref_err) / ref_err:+.2f} %")
-    console = Console()
+    console = Console(width=max(Console().width, 120))
     console.print(table)
+    load = os.getloadavg()[0]
+    console.print(f"load average during the run: {load:.1f} on {os.cpu_count()} cores")
 
-    ours = list(runs)[1]
-    py_ours, rss_ours = peak_memory(runs[ours])
-    py_ref, rss_ref = peak_memory(runs[ref_name])
-    console.print(f"peak Python allocations (tracemalloc): nfqdrive {py_ours:.1f} MB, "
-                  f"reference {py_ref:.1f} MB; process max RSS after both: {rss_ref:.0f} MB")
-    trainer = RpropTrainer(x, SIZES, ["sigmoid"] * 3, NFQConfig())
-    buffers = sum(b.numel() * b.element_size() for b in
-                  [*trainer.a, trainer.y, trainer.err, trainer.mask, trainer.neg_targets,
-                   *trainer.delta[:-1], *trainer.partial])
-    console.print(f"nfqdrive training buffers: {buffers / 2**20:.1f} MB (allocated once per fit)")
+    rss_ours, py_ours = peak_memory("nfqdrive")
+    rss_ref, py_ref = peak_memory("reference")
+    console.print(f"peak memory of one iteration in a fresh process (RSS above the start / "
+                  f"tracemalloc peak): nfqdrive {rss_ours:.1f} / {py_ours:.1f} MB, reference "
+                  f"{rss_ref:.1f} / {py_ref:.1f} MB")
     torch_s, numpy_s = target_time(layers)
     console.print(f"targets, min over 7 actions for {N_PATTERNS} next states: {1e3 * torch_s:.1f} "
                   f"ms (fit's torch forward pass), {1e3 * numpy_s:.1f} ms (NumPy QFunction)")

@@ -73,12 +73,13 @@ def fit(
         raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
     av = _check_action_values(action_values, transitions)
     n_actions = av.shape[0]
-    _check_costs(transitions, config)
     if q is not None:
         _check_continuation(q, av, transitions, config)
+    warm_q = q if q is not None and not config.reinit_each_iteration else None
+    target_scale = warm_q.target_scale if warm_q is not None else config.target_scale
+    _check_costs(transitions, config, target_scale)
     goals = _check_goal_states(goal_states, transitions, config)
     rng = np.random.default_rng(config.seed)
-    warm_q = q if q is not None and not config.reinit_each_iteration else None
 
     # --- the pattern inputs (s, a) are the same in every iteration ---------------------------
     inputs = np.hstack([transitions.states, av[transitions.actions]])
@@ -91,10 +92,8 @@ def fit(
         inputs = np.vstack([inputs, np.hstack([goals[rows], av[hint_actions]])])
     if warm_q is not None:
         offset, scale = warm_q.input_offset, warm_q.input_scale
-        target_scale = warm_q.target_scale
     else:
         offset, scale = _input_scaling(inputs[: len(transitions)], config.input_scaling)
-        target_scale = config.target_scale
     sizes = [inputs.shape[1], *config.hidden, 1]
     activations = [config.activation] * len(config.hidden) + [config.output_activation]
     trainer = RpropTrainer((inputs - offset) * scale, sizes, activations, config,
@@ -112,9 +111,9 @@ def fit(
 
     # --- init_MLP() -> Q_0 -------------------------------------------------------------------
     layers = warm_q.layers if warm_q is not None else init_layers(sizes, config.init_range, rng)
-    # Q_0: zero, the fresh network, or the given q (evaluated by itself when its scaling
-    # differs from this fit's, i.e. when re-initialising).
-    q_0_layers = layers if warm_q is not None or config.initial_q == "network" else None
+    # Q_0 is the given q (evaluated by itself if re-initialising: its scaling is not this
+    # fit's), its weights when warm-starting, the fresh network, or zero.
+    q_0_is_net = warm_q is not None or config.initial_q == "network"
 
     history = list(q.metadata.get("fit", {}).get("train_errors", [])) if q is not None else []
     bar = _Progress(iterations) if progress else None
@@ -123,7 +122,7 @@ def fit(
             # --- generate_pattern_set: target = c + gamma * min_b Q_k(s', b) ------------------
             if k == 0 and q is not None and warm_q is None:
                 bootstrap = q(transitions.next_states).min(axis=1)
-            elif k == 0 and q_0_layers is None:
+            elif k == 0 and not q_0_is_net:
                 bootstrap = np.zeros(n)
             else:
                 bootstrap = min_q(layers)
@@ -475,16 +474,16 @@ def _check_action_values(action_values: Any, t: Transitions) -> np.ndarray:
     return av
 
 
-def _check_costs(t: Transitions, config: NFQConfig) -> None:
+def _check_costs(t: Transitions, config: NFQConfig, target_scale: float) -> None:
     if config.output_activation != "sigmoid":
         return
-    scaled = t.costs * config.target_scale
+    scaled = t.costs * target_scale
     bad = (scaled < 0) | (scaled > 1)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise ValueError(
             f"cost {t.costs[row]} at row {row} cannot be a target of the sigmoid output unit: "
-            f"costs * target_scale ({config.target_scale}) must lie in [0, 1] (costs found in "
+            f"costs * target_scale ({target_scale}) must lie in [0, 1] (costs found in "
             f"[{t.costs.min()}, {t.costs.max()}]); rescale the costs, lower "
             "config.target_scale or use output_activation='linear'"
         )
