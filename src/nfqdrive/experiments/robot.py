@@ -316,14 +316,40 @@ def fit_to_wheels(twists: np.ndarray, limit: float, params: RobotParams | None =
     return twists * scale[:, None]
 
 
+def holdable(twist: np.ndarray, band: float, params: RobotParams | None = None, *,
+             u_limit: float = 0.9, cycles: int = 300, gain: float = 0.004) -> bool:
+    """Whether the noise-free robot can hold command ``twist`` with every |u| <= ``u_limit``.
+
+    A search, not a controller under test: each wheel's input integrates its speed error
+    (``gain`` per rad/s and cycle) for ``cycles`` cycles from rest; the command is holdable if
+    every wheel ends within band / 2 of its target with inputs inside the limit. Needed because
+    :func:`~nfqdrive.plants.omni_robot.reachable_speed` bounds the patterns where no wheel
+    fights the others: a fast translation that loads all three wheels (rollers rolling
+    sideways against friction) saturates the motors far below 90 % of it (measured: x at
+    2.7 m/s needs |u| > 1 on two wheels).
+    """
+    p = params if params is not None else RobotParams()
+    quiet = p.replace(motor=p.motor.noise_free().replace(latency_cycles=0))
+    robot = OmniRobot(quiet)
+    robot.reset(seed=0)
+    targets = wheel_speeds(twist, p)
+    u = np.zeros(3)
+    for _ in range(cycles):
+        reading = robot.step(u)
+        u = np.clip(u + gain * (targets - reading.speed), -1.0, 1.0)
+    return bool(np.all(np.abs(targets - robot.true_speed) < 0.5 * band)
+                and np.all(np.abs(u) <= u_limit))
+
+
 def random_commands(rng: np.random.Generator, n: int, config: RobotExperimentConfig,
                     limit: float, params: RobotParams | None = None) -> np.ndarray:
     """``n`` commands across the robot's range: translations, rotations and combinations.
 
     Kinds in turn (random order): translation in a random direction at up to ``max_speed``;
     rotation at up to ``max_rotation``; both together. Each is scaled into the wheels' range
-    (:func:`fit_to_wheels`). A command whose wheel targets all lie within two bands of the
-    previous command's is redrawn (it would measure nothing).
+    (:func:`fit_to_wheels`), then scaled down by 15 % steps (direction kept) until the robot
+    can hold it (:func:`holdable`). A command whose wheel targets all lie within two bands of
+    the previous command's is redrawn (it would measure nothing).
     """
     band = config.task.band
     kinds = rng.permutation(np.arange(n) % 3)
@@ -340,6 +366,8 @@ def random_commands(rng: np.random.Generator, n: int, config: RobotExperimentCon
             elif kind == 1:
                 twist[:2] = 0.0
             twist = fit_to_wheels(twist, limit, params)[0]
+            while not holdable(twist, band, params):
+                twist = 0.85 * twist
             wheels = wheel_speeds(twist, params)
             if np.abs(wheels - previous).max() >= 2 * band:
                 break
@@ -589,6 +617,11 @@ def run_robot_experiment(
     limit = config.wheel_fraction * float(reach.min())
     chains = evaluation_chains(config, limit, params)
 
+    say("bound (single-drive DP on the floor load, an approximation)")
+    start = time.perf_counter()
+    bounds = [chain_bound(c, task.config, config.bound_load, params) for c in chains]
+    bound_seconds = time.perf_counter() - start
+
     # --- section IV proper: collect, train, evaluate (timed) ---------------------------------
     section_start = time.perf_counter()
     say(f"random driving ({config.collection}): {config.episodes} episodes x "
@@ -598,8 +631,7 @@ def run_robot_experiment(
     controller = learned["controller"]
     controller.save(out_dir / "controller.npz")
     say(f"NFQ: {config.iterations} iterations took {learned['training_seconds']:.1f} s")
-    say("bound (single-drive DP, approximation) and evaluation")
-    bounds = [chain_bound(c, task.config, config.bound_load, params) for c in chains]
+    say("evaluation")
     runs: dict[str, list[DriveRun]] = {"nfq_robot": [drive(controller, c, params)
                                                      for c in chains]}
     scores = {"nfq_robot": score(runs["nfq_robot"], bounds, band)}
@@ -641,6 +673,7 @@ def run_robot_experiment(
         "training_seconds": learned["training_seconds"],
         "collection_wall_seconds": learned["collection_seconds"],
         "section_iv_wall_seconds": section_seconds,
+        "bound_wall_seconds": bound_seconds,
         "nfq_iterations": config.iterations,
         "collection": config.collection,
         "reachable_wheel_speed": reach.tolist(),
@@ -796,7 +829,8 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
         "",
         f"- NFQ training: {metrics['training_seconds']:.1f} s; collection (simulated): "
         f"{metrics['collection_wall_seconds']:.1f} s; section IV end to end (collection, "
-        f"training, bound, evaluation): {metrics['section_iv_wall_seconds']:.1f} s",
+        f"training, evaluation): {metrics['section_iv_wall_seconds']:.1f} s; the bound "
+        f"(computed once for all controllers): {metrics['bound_wall_seconds']:.1f} s",
         f"- evaluation: fig. 10 plus {n_chains - 1} seeded chains of {config.eval_commands} "
         f"commands ({config.eval_cycles} cycles each), every chain from rest; commands up to "
         f"{config.max_speed:g} m/s and {config.max_rotation:g} rad/s, scaled so every wheel "
