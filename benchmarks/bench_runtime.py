@@ -76,14 +76,19 @@ class _NullPlant:
         return self.reading
 
 
-def loop_overhead_us(cycles: int = 50_000) -> float:
-    """The loop's own work per cycle (records, checks), unpaced, with a plant and a policy
-    that do nothing, microseconds."""
+def loop_overhead_us(cycles: int = 20_000, repeats: int = 3) -> float:
+    """The loop's own work per cycle (records, checks), unpaced at SCHED_FIFO (so that other
+    processes do not inflate it), with a plant and a policy that do nothing; best of
+    ``repeats``, microseconds."""
     u = np.zeros(1)
-    start = time.perf_counter()
-    run_loop(_NullPlant(), lambda reading, target: u, 0.0, cycles=cycles,
-             config=LoopConfig(paced=False, handle_signals=False))
-    return 1e6 * (time.perf_counter() - start) / cycles
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run_loop(_NullPlant(), lambda reading, target: u, 0.0, cycles=cycles,
+                 config=LoopConfig(paced=False, handle_signals=False, realtime=True,
+                                   lock_memory=False))
+        best = min(best, (time.perf_counter() - start) / cycles)
+    return 1e6 * best
 
 
 def summarise(result: LoopResult) -> dict[str, float]:

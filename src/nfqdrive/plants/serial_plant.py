@@ -532,7 +532,9 @@ class SerialPlant:
 
     def _handshake(self) -> BoardInfo:
         start = time.monotonic()
-        retry = min(0.25, max(self.timeout, 0.05))
+        # A booting board (most Arduinos reset when the port opens) misses early HELLOs;
+        # a quarter second between tries keeps its receive buffer from filling with them.
+        retry = 0.25
         while True:
             seq = self._send("HELLO")
             fields = self._reply(seq, time.monotonic() + retry)
