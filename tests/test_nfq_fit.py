@@ -191,6 +191,26 @@ def test_fit_runs_the_paper_workload():
     assert q(s[:3]).shape == (3, 7)
 
 
+def test_thread_count_does_not_change_the_result():
+    """Big enough for chunked gradients and multi-threaded ops; a few epochs only."""
+    import torch
+
+    rng = np.random.default_rng(1)
+    n = 9000
+    s = rng.normal(size=(n, 3))
+    t = Transitions(s, rng.integers(3, size=n), rng.uniform(0, 0.05, n), s * 0.9, np.zeros(n))
+    cfg = NFQConfig(epochs=3)
+    before = torch.get_num_threads()
+    one = fit(t, [-1.0, 0.0, 1.0], cfg, 2, threads=1)
+    two = fit(t, [-1.0, 0.0, 1.0], cfg, 2, threads=2)
+    assert torch.get_num_threads() == before  # restored
+    for (wa, ba), (wb, bb) in zip(one.layers, two.layers, strict=True):
+        np.testing.assert_array_equal(wa, wb)
+        np.testing.assert_array_equal(ba, bb)
+    with pytest.raises(ValueError, match="threads"):
+        fit(t, [-1.0, 0.0, 1.0], cfg, 1, threads=0)
+
+
 def test_torch_forward_pass_used_for_targets_agrees_with_the_numpy_qfunction():
     from nfqdrive.nfq import RpropTrainer
 
