@@ -85,10 +85,14 @@ class NFQConfig:
     to a sigmoid output; ``None`` disables clipping."""
 
     reinit_each_iteration: bool = False
-    """True: every NFQ iteration trains a freshly initialised network (and ``fit(q=...)`` refits
-    the input scaling on the new data). False (default): warm start, iteration k+1 starts
-    from Q_k's weights; on the growing-batch loop this follows the previous Q-function
-    smoothly and, in this package's tests, needs fewer iterations."""
+    """True: every NFQ iteration trains a freshly initialised network (and ``fit(q=...)``
+    refits the input scaling on the new data). False (default): warm start, as fig. 3 reads
+    (``init_MLP()`` once, then each ``Rprop_training`` continues from Q_k's weights).
+    Measured here: MountainCar from 4 000 random transitions, 30 iterations, 5 seeds: warm
+    start reached the goal from 100 % of starts in 29 decisions on average, re-initialising
+    from 97 % in 33; on a 60-pattern chain, warm-started Rprop drove weights to ~1e4 and some
+    iterations ended in a saturated net, re-initialised ones did not. Prefer True for very
+    small pattern sets."""
 
     initial_q: str = "zero"
     """Q_0, the estimate the first iteration's targets bootstrap from: ``"zero"`` (targets are

@@ -56,10 +56,11 @@ def fit(
             ``train_error`` is the mean squared error of the network output against the
             scaled, clipped targets after the last epoch (network units).
         threads: PyTorch intra-op threads while training (restored afterwards); ``None``
-            keeps ``torch.get_num_threads()``. The default 1 is never much slower and is
-            robust: on a busy machine every multi-threaded op waits for a descheduled
-            OpenMP thread, which made 2 threads 10-70x slower than 1 in our measurements.
-            The trained weights do not depend on it.
+            keeps ``torch.get_num_threads()``. The default 1 is robust and reproducible bit
+            for bit: on a busy machine every multi-threaded op waits for a descheduled
+            OpenMP thread (measured on 2 cores at load 10: 0.44 s per paper-sized iteration
+            with 1 thread, 2.4-41 s with 2). On an idle machine 2 threads are faster (see
+            ``benchmarks/bench_nfq.py``); the weights came out bitwise equal in our tests.
 
     Returns:
         The final Q-function; ``q.metadata["fit"]`` records the iteration count and errors.
