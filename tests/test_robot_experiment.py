@@ -63,7 +63,7 @@ def test_command_writes_every_file_with_the_required_keys(tmp_path, monkeypatch)
     for name in ("nfq_robot", "nfq_free_motor", "pid_joint"):
         assert set(metrics[name]["body_speed_rmse"]) == {"vx", "vy", "omega"}
         assert 0.0 <= metrics[name]["settled_fraction"] <= 1.0
-    assert set(metrics["collection_comparison"]) == {"levels", "delta_u"}
+    assert set(metrics["collection_comparison"]) == {"levels", "delta_u", "mixed"}
     assert json.loads((out / "config.json").read_text())["seed"] == 3
     assert len(read_log(out / "transitions.parquet")) == TINY.transitions
 
@@ -162,6 +162,7 @@ def test_level_driving_collection_has_valid_actions_only():
 @pytest.mark.parametrize("change", [
     {"episodes": 0}, {"iterations": 0}, {"collection": "gaussian"}, {"level_hold": (5, 2)},
     {"relabel_targets": -1}, {"wheel_fraction": 1.5}, {"bound_load": "moon"},
+    {"reference_loads": ("air", "ice")},
     {"hold_cycles": 0}, {"max_speed": 0.0}, {"episode_cycles": 2.5},
 ])
 def test_bad_config_errors(change):

@@ -53,8 +53,9 @@ from nfqdrive.experiments.learning import LearningConfig, relabel
 from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed, wheel_speeds
 
-#: The kinds of random driving :func:`collect_random` implements.
-COLLECTIONS = ("delta_u", "levels")
+#: The kinds of random driving :func:`collect_random` implements (``mixed``: episodes
+#: alternate between ``delta_u`` and ``levels``).
+COLLECTIONS = ("delta_u", "levels", "mixed")
 #: The paper's fig. 10: forward 0.5 m/s (robot frame: y forward), then rotate at 2 rad/s.
 FIG10_COMMANDS = ((0.0, 0.5, 0.0), (0.0, 0.0, 2.0))
 #: Controllers of the comparison, in table order.
@@ -82,6 +83,9 @@ class RobotExperimentConfig:
     """NFQ iterations on the pooled transitions (the paper: 30)."""
     relabel_targets: int = 4
     """Extra copies of every transition with other random targets (0 = the paper's method)."""
+    silent_start: bool = False
+    """Bootstrap the first NFQ targets from Q_0 ~ 0 (the random start network's output unit
+    driven to ~0) instead of the random network's arbitrary ~0.5."""
     nfq: NFQConfig = field(default_factory=NFQConfig)
     """Network and Rprop settings (the paper: 5-10-10-1 sigmoid, 300 Rprop epochs)."""
     task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
@@ -103,6 +107,9 @@ class RobotExperimentConfig:
     robot's reachable wheel speed (:func:`~nfqdrive.plants.omni_robot.reachable_speed`)."""
     bound_load: str = "floor"
     """Single-motor load whose DP bound approximates a robot wheel's (see the module doc)."""
+    reference_loads: tuple[str, ...] = ("heavy",)
+    """Further single-motor loads whose DP bounds are reported beside (the robot's wheel
+    loads lie between floor and heavy: rotation about floor, translation heavier)."""
     free_motor: LearningConfig = field(
         default_factory=lambda: LearningConfig(load="air", relabel_targets=4))
     """Learning run of the section III controller on the free motor (when none is given);
@@ -136,8 +143,9 @@ class RobotExperimentConfig:
             raise ValueError("max_speed (m/s) and max_rotation (rad/s) must be > 0")
         if not 0.0 < self.wheel_fraction <= 1.0:
             raise ValueError(f"wheel_fraction must be in (0, 1], got {self.wheel_fraction}")
-        if self.bound_load not in ("air", "floor", "heavy"):
-            raise ValueError(f"bound_load must be air, floor or heavy, got {self.bound_load!r}")
+        for load in (self.bound_load, *self.reference_loads):
+            if load not in ("air", "floor", "heavy"):
+                raise ValueError(f"bound loads must be air, floor or heavy, got {load!r}")
 
     @property
     def transitions(self) -> int:
@@ -148,6 +156,7 @@ class RobotExperimentConfig:
         """JSON-able dict (nested configs included)."""
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data["level_hold"] = list(self.level_hold)
+        data["reference_loads"] = list(self.reference_loads)
         data["nfq"] = self.nfq.to_dict()
         data["task"] = self.task.to_dict()
         data["free_motor"] = self.free_motor.to_dict()
@@ -245,12 +254,16 @@ def collect_random(
     by wheel; the log's ids are (episode, step = cycle, motor = wheel).
     """
     robot = OmniRobot(params)
-    driver = make_driver(kind, task, rng, config)
+    if kind == "mixed":
+        drivers = [make_driver(k, task, rng, config) for k in ("delta_u", "levels")]
+    else:
+        drivers = [make_driver(kind, task, rng, config)]
     cycles = config.episode_cycles
     parts = []
     wheels = np.arange(3)
     for episode in range(config.episodes):
         reading = robot.reset(seed=int(rng.integers(2**31)))
+        driver = drivers[episode % len(drivers)]
         driver.reset(np.zeros(3))
         target = task.sample_targets(rng, 3)
         states = np.empty((cycles, 3, 4))
@@ -282,7 +295,21 @@ def train(data: Transitions, task: SpeedTask, config: RobotExperimentConfig,
     # (the fit's default) was worse on the single motor (see the class docs of untrained_q).
     q0 = untrained_q(task, seed=config.seed, hidden=config.nfq.hidden,
                      init_range=config.nfq.init_range)
+    if config.silent_start:
+        q0 = _silent(q0)
     return fit(patterns, task.action_values, config.nfq, config.iterations, q=q0)
+
+
+def _silent(q: QFunction) -> QFunction:
+    """``q`` with output weights 0 and bias -8: Q ~ 3e-4 everywhere, same input scaling.
+
+    With gamma = 0.95 a start value of ~0.5 still biases the targets by 0.5 * 0.95^30 = 0.11
+    after 30 iterations, half the largest true Q (c / (1 - gamma) = 0.2).
+    """
+    layers = [(w.copy(), b.copy()) for w, b in q.layers]
+    layers[-1] = (np.zeros_like(layers[-1][0]), np.full_like(layers[-1][1], -8.0))
+    return QFunction(layers, q.activations, q.action_values, input_offset=q.input_offset,
+                     input_scale=q.input_scale, target_scale=q.target_scale, config=q.config)
 
 
 # ------------------------------------------------------------------ commands
@@ -620,6 +647,8 @@ def run_robot_experiment(
     say("bound (single-drive DP on the floor load, an approximation)")
     start = time.perf_counter()
     bounds = [chain_bound(c, task.config, config.bound_load, params) for c in chains]
+    references = {load: [chain_bound(c, task.config, load, params) for c in chains]
+                  for load in config.reference_loads}
     bound_seconds = time.perf_counter() - start
 
     # --- section IV proper: collect, train, evaluate (timed) ---------------------------------
@@ -662,7 +691,13 @@ def run_robot_experiment(
     bound_steps = int(sum(int(b.sum()) for b in bounds))
     scores["bound"] = {"steps_outside_band": bound_steps, "optimality_ratio": 1.0,
                        "settled_fraction": None, "body_speed_rmse": None,
-                       "load": config.bound_load, "approximation": True}
+                       "load": config.bound_load, "approximation": True,
+                       "reference_loads": {load: int(sum(int(b.sum()) for b in ref))
+                                           for load, ref in references.items()}}
+    for name in CONTROLLER_NAMES:
+        scores[name]["ratio_against_reference_loads"] = {
+            load: optimality_ratio(scores[name]["steps_outside_band"], steps)
+            for load, steps in scores["bound"]["reference_loads"].items()}
 
     fig10 = {name: per_chain(r[0], bounds[0], band) for name, r in runs.items()}
     fig10["bound"] = {"steps_outside_band": int(bounds[0].sum())}
@@ -855,6 +890,11 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
             f"{_rmse(m['body_speed_rmse'])} |")
     lines.append(f"| bound (APPROXIMATION: single drive, `{config.bound_load}` load) | "
                  f"{c['bound']['steps_outside_band']} | 1.00 | - | - | - | - | - |")
+    for load, steps in c["bound"]["reference_loads"].items():
+        ratios = ", ".join(f"{name} {_fmt(c[name]['ratio_against_reference_loads'][load])}"
+                           for name in CONTROLLER_NAMES)
+        lines += ["", f"Reference: the same bound under the `{load}` load: {steps} steps; "
+                  f"ratios against it: {ratios}."]
     lines += [
         "",
         "The bound is not exact for the coupled robot: each wheel's command is scored as a "
@@ -891,7 +931,8 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
     lines += ["", "`delta_u`: uniformly random dU through the integrating output "
               f"(held {config.hold_cycles} cycle(s)); `levels`: random levels of U held "
               f"{config.level_hold[0]}-{config.level_hold[1]} cycles, reached through the "
-              "integrating actions (every logged action is the one applied).", "",
+              "integrating actions (every logged action is the one applied); `mixed`: "
+              "episodes alternate between the two. Same budget and seed for each.", "",
               "## Figures", "", "![fig10](fig10.png)", "", "![commands](commands.png)", ""]
     return "\n".join(lines)
 
