@@ -52,6 +52,71 @@ def curve(
     typer.echo(f"wrote {paths['csv']} and {paths['png']}")
 
 
+@app.command()
+def motor(
+    out: OutDir = Path("runs/motor"),
+    seed: Seed = 0,
+    load: Annotated[
+        str, typer.Option(help="Load condition learned on: air (L0), floor (L1), heavy (L2).")
+    ] = "air",
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Episodes of 100 cycles (33 ms each) of interaction.")
+    ] = 60,
+    epochs: Annotated[int, typer.Option(min=1, help="Rprop epochs per NFQ iteration.")] = 300,
+    relabel: Annotated[
+        int, typer.Option(min=0, help="Relabelled copies of each transition (0: paper).")
+    ] = 9,
+    curve_seeds: Annotated[
+        int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")
+    ] = 5,
+    eval_tasks: Annotated[int, typer.Option(min=1, help="Evaluation tasks per load.")] = 20,
+) -> None:
+    """Paper section III: learn a speed controller from scratch on the simulated motor
+    (growing batch, epsilon-greedy, NFQ every 2 episodes), evaluate it on seeded task sets of
+    every load against the bound, and write OUT/report.md, OUT/metrics.json, the figures
+    (figs. 5-8, learning curve, free controller under load), OUT/controller.npz and the
+    transition log OUT/transitions.parquet."""
+    import dataclasses
+
+    from nfqdrive.experiments.learning import LearningConfig
+    from nfqdrive.experiments.motor import MotorExperimentConfig, run_motor_experiment
+    from nfqdrive.nfq import NFQConfig
+    from nfqdrive.plants.dc_motor import resolve_load
+
+    try:
+        resolve_load(load)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--load") from None
+    learning = LearningConfig(load=load, episodes=episodes, relabel_targets=relabel, seed=seed,
+                              nfq=dataclasses.replace(NFQConfig(), epochs=epochs, seed=seed))
+    config = MotorExperimentConfig(learning=learning, curve_seeds=curve_seeds,
+                                   eval_tasks=eval_tasks)
+    metrics = run_motor_experiment(out, config, progress=typer.echo)
+    for name, per_load in metrics["controllers"].items():
+        for load_name, m in per_load.items():
+            typer.echo(f"{name:5s} {load_name:6s} optimality ratio "
+                       f"{m['optimality_ratio']:.2f}  settled {m['settled_fraction']:.2f}")
+    typer.echo(f"wrote {out / 'report.md'}")
+
+
+def _register_commands() -> None:
+    from nfqdrive.experiments.pid import register as register_pid
+    from nfqdrive.export.commands import register as register_export
+    from nfqdrive.runtime.commands import register as register_runtime
+
+    register_pid(app)
+    register_runtime(app)
+    register_export(app)
+    try:
+        from nfqdrive.experiments.robot import register as register_robot
+    except ImportError:  # the robot experiment lands separately
+        return
+    register_robot(app)
+
+
+_register_commands()
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -51,7 +51,10 @@ class NFQController:
         self.task = task if isinstance(task, SpeedTask) else SpeedTask(task)
         if q.state_dim != 4:
             raise ValueError(f"the Q-function takes {q.state_dim}-D states; the task needs 4")
-        if not np.allclose(q.action_values[:, 0], self.task.action_values):
+        q_actions = q.action_values[:, 0]
+        if q_actions.shape != self.task.action_values.shape or not np.allclose(
+            q_actions, self.task.action_values
+        ):
             raise ValueError(
                 f"Q-function action values {q.action_values[:, 0].tolist()} differ from the "
                 f"task's {self.task.action_values.tolist()}"

@@ -37,6 +37,11 @@ class SpeedTaskConfig:
     """Random targets are drawn uniformly within +- this fraction of the reachable speed."""
     reachable_speed: float = 110.0
     """Largest |target| the plant can hold, rad/s (set from the plant's steady-state curve)."""
+    cost_on: str = "next"
+    """Which state of a transition (s, a, s') eq. (2) is charged on: ``"next"`` (c(s'), the
+    state the action leads to) or ``"current"`` (c(s), as eq. (2) is written). Both sum to
+    the same steps outside the band along a trajectory (shifted by one decision); charging
+    s' credits the action with the cost it causes and learned faster here (README)."""
     state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
     """Names of the state columns (I in A, U normalised, E and w in rad/s)."""
 
@@ -59,6 +64,8 @@ class SpeedTaskConfig:
             raise ValueError(f"episode_cycles must be >= 1, got {self.episode_cycles}")
         if not 0.0 < self.target_fraction <= 1.0:
             raise ValueError(f"target_fraction must be in (0, 1], got {self.target_fraction}")
+        if self.cost_on not in ("next", "current"):
+            raise ValueError(f"cost_on must be 'next' or 'current', got {self.cost_on!r}")
         if not self.reachable_speed > self.band:
             raise ValueError(
                 f"reachable_speed must exceed the band, got {self.reachable_speed} rad/s"
@@ -113,6 +120,10 @@ class SpeedTask:
     def cost(self, states: np.ndarray) -> np.ndarray:
         """Eq. (2): c(s) = 0 if |E| < band else c, for states of shape (N, 4)."""
         return np.where(self.outside_band(states[:, 2]), self.config.step_cost, 0.0)
+
+    def transition_cost(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        """Cost of transitions (s, a, s') per ``cost_on``: eq. (2) of s' or of s."""
+        return self.cost(next_states if self.config.cost_on == "next" else states)
 
     def sample_targets(self, rng: np.random.Generator, size: int) -> np.ndarray:
         """Uniform random targets within +- target_fraction * reachable_speed, rad/s."""

@@ -36,6 +36,9 @@ class LearningConfig:
     """Extra copies of every recorded motor transition with other random targets
     (E = w_d - w recomputed, cost recomputed): the target does not change the motor's
     dynamics, so this adds patterns without interaction. 0 = the paper's method."""
+    relabel_near_fraction: float = 0.0
+    """Share of relabelled targets drawn near the recorded speed (normal, std 3 bands) rather
+    than uniform over the range: precision matters where the speed is close to its target."""
     hint_to_goal: float = 0.0
     """Fraction of hint-to-goal patterns (states inside the band, target 0); 0 = off."""
     task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
@@ -50,6 +53,8 @@ class LearningConfig:
             raise ValueError("episodes, episodes_per_fit and iterations_per_fit must be >= 1")
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
+        if not 0.0 <= self.relabel_near_fraction <= 1.0:
+            raise ValueError("relabel_near_fraction must be in [0, 1]")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
 
@@ -78,19 +83,27 @@ class LearningResult:
 
 
 def relabel(transitions: Transitions, task: SpeedTask, copies: int,
-            rng: np.random.Generator) -> Transitions:
-    """``copies`` extra versions of each transition with random targets (state column E)."""
+            rng: np.random.Generator, near_fraction: float = 0.0) -> Transitions:
+    """``copies`` extra versions of each transition with random targets (state column E).
+
+    A share ``near_fraction`` of the new targets lies near the recorded speed (normal, std
+    three bands), the rest uniform over the task's target range.
+    """
     if copies == 0:
         return transitions
     parts = [transitions]
+    limit = task.config.target_fraction * task.config.reachable_speed
     for _ in range(copies):
         targets = task.sample_targets(rng, len(transitions))
+        near = rng.random(len(transitions)) < near_fraction
+        targets[near] = np.clip(transitions.states[near, 3] + rng.normal(
+            0.0, 3.0 * task.config.band, int(near.sum())), -limit, limit)
         states = transitions.states.copy()
         nxt = transitions.next_states.copy()
         states[:, 2] = targets - states[:, 3]
         nxt[:, 2] = targets - nxt[:, 3]
-        parts.append(Transitions(states, transitions.actions, task.cost(states), nxt,
-                                 transitions.terminal))
+        parts.append(Transitions(states, transitions.actions,
+                                 task.transition_cost(states, nxt), nxt, transitions.terminal))
     return Transitions.concatenate(parts)
 
 
@@ -99,6 +112,22 @@ def goal_states(transitions: Transitions, task: SpeedTask, rng: np.random.Genera
     states = transitions.states.copy()
     states[:, 2] = rng.uniform(-0.5, 0.5, len(states)) * task.config.band
     return states
+
+
+def silent_copy(q: QFunction, target_scale: float = 1.0) -> QFunction:
+    """``q`` with its output unit driven to ~0 (bias -8): Q_0 = 0 for the first targets.
+
+    The first NFQ call warm-starts from the random network the episodes began with, so its
+    nominal input scaling holds for the whole run (scaling fitted on the first, narrow
+    episodes would squash everything seen later). Bootstrapping from that network's arbitrary
+    outputs (~0.5) would bias every target by gamma^k * 0.5 for many iterations, so the first
+    targets bootstrap from ~0 instead; Rprop's sign-based steps lift the saturated unit at once.
+    """
+    layers = [(w, b) for w, b in q.layers]
+    w_out, _ = layers[-1]
+    layers[-1] = (np.zeros_like(w_out), np.full(1, -8.0))
+    return QFunction(layers, q.activations, q.action_values, input_offset=q.input_offset,
+                     input_scale=q.input_scale, target_scale=target_scale, config=q.config)
 
 
 def learn_growing_batch(
@@ -133,6 +162,7 @@ def learn_growing_batch(
             "learning": config.to_dict(),
         })
     recorded: list[Transitions] = []
+    patterns: list[Transitions] = []  # recorded plus relabelled copies, fixed once made
     snapshots: list[tuple[int, QFunction]] = []
     trace = {k: [] for k in ("speed", "target", "u", "delta_u")}
     training_seconds = 0.0
@@ -155,21 +185,24 @@ def learn_growing_batch(
                     trace["target"].append(target[0])
                     trace["u"].append(u[0])
                     trace["delta_u"].append(task.action_values[actions[t]])
-            batch = Transitions(states, actions, task.cost(states), next_states,
-                                np.zeros(cycles, dtype=bool))
+            batch = Transitions(states, actions, task.transition_cost(states, next_states),
+                                next_states, np.zeros(cycles, dtype=bool))
             recorded.append(batch)
+            patterns.append(relabel(batch, task, config.relabel_targets, rng,
+                                    config.relabel_near_fraction))
             if log is not None:
                 log.append(batch.states, batch.actions, batch.costs, batch.next_states,
                            episode=episode, step=np.arange(cycles))
             if (episode + 1) % config.episodes_per_fit == 0 or episode + 1 == config.episodes:
-                data = Transitions.concatenate(recorded)
-                patterns = relabel(data, task, config.relabel_targets, rng)
-                goals = goal_states(patterns, task, rng) if config.hint_to_goal > 0 else None
+                pattern_set = Transitions.concatenate(patterns)
+                goals = goal_states(pattern_set, task, rng) if config.hint_to_goal > 0 else None
                 start = time.perf_counter()
-                trained = fit(patterns, task.action_values, nfq_config,
-                              config.iterations_per_fit, q=trained, goal_states=goals)
+                start_q = trained if trained is not None else silent_copy(
+                    q, nfq_config.target_scale)
+                trained = fit(pattern_set, task.action_values, nfq_config,
+                              config.iterations_per_fit, q=start_q, goal_states=goals)
                 training_seconds += time.perf_counter() - start
-                snapshots.append((len(data), trained))
+                snapshots.append((sum(len(r) for r in recorded), trained))
                 controller.q = trained
             if progress is not None:
                 progress(episode + 1, config.episodes)

@@ -1,0 +1,118 @@
+"""Tests for the speed task and the integrating-output NFQ controller (nfqdrive.control)."""
+
+import numpy as np
+import pytest
+
+from nfqdrive.control import SpeedController, SpeedTask, SpeedTaskConfig
+from nfqdrive.control.nfq_controller import (
+    NFQController,
+    RandomIntegratingController,
+    untrained_q,
+)
+from nfqdrive.plants.protocol import Reading
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"action_values": ()}, "at least one action"),
+        ({"band": 0.0}, "band"),
+        ({"band": -1.0}, "band"),
+        ({"step_cost": 0.0}, "step_cost"),
+        ({"u_min": 0.5, "u_max": 0.1}, "u_min"),
+        ({"action_values": (0.1, 0.1)}, "distinct"),
+        ({"reachable_speed": 3.0}, "reachable_speed"),
+        ({"cost_on": "later"}, "cost_on"),
+    ],
+)
+def test_bad_task_configuration_gets_a_clear_error(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SpeedTaskConfig(**kwargs)
+
+
+def test_cost_is_eq_2_and_charged_on_the_configured_state():
+    task = SpeedTask()
+    inside = np.array([[0.0, 0.0, 4.9, 0.0]])
+    outside = np.array([[0.0, 0.0, -5.0, 0.0]])
+    assert task.cost(inside).tolist() == [0.0]
+    assert task.cost(outside).tolist() == [0.01]
+    assert task.transition_cost(inside, outside).tolist() == [0.01]
+    current = SpeedTask(SpeedTaskConfig(cost_on="current"))
+    assert current.transition_cost(inside, outside).tolist() == [0.0]
+
+
+def test_integration_clips_and_rejects_bad_indices():
+    task = SpeedTask()
+    assert task.integrate(np.array([0.95, -0.95]), np.array([6, 0])).tolist() == [1.0, -1.0]
+    with pytest.raises(ValueError, match="out of range"):
+        task.integrate(np.zeros(1), np.array([7]))
+
+
+def test_task_config_round_trips_through_dict():
+    cfg = SpeedTaskConfig(band=3.0, action_values=(-0.1, 0.0, 0.1))
+    assert SpeedTaskConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def _reading(n):
+    return Reading(current=np.zeros(n), speed=np.linspace(-50, 50, n))
+
+
+def test_nfq_controller_follows_the_protocol_and_integrates_greedy_actions():
+    task = SpeedTask()
+    q = untrained_q(task, seed=0)
+    controller = NFQController(q, task)
+    assert isinstance(controller, SpeedController)
+    controller.reset(np.full(4, 0.2))
+    reading = _reading(4)
+    target = np.array([10.0, -10.0, 0.0, 80.0])
+    u = controller(reading, target)
+    states = task.state(reading, np.full(4, 0.2), target)
+    expected = np.clip(0.2 + task.action_values[q.greedy(states)], -1, 1)
+    assert np.allclose(u, expected)
+    assert np.array_equal(controller.last_actions, q.greedy(states))
+
+
+def test_exploration_is_seeded_and_needs_a_generator():
+    task = SpeedTask()
+    q = untrained_q(task, seed=0)
+    with pytest.raises(ValueError, match="rng"):
+        NFQController(q, task, epsilon=0.2)
+
+    def actions(seed):
+        c = NFQController(q, task, epsilon=1.0, rng=np.random.default_rng(seed))
+        c.reset(np.zeros(50))
+        c(_reading(50), np.zeros(50))
+        return c.last_actions
+
+    assert np.array_equal(actions(1), actions(1))
+    assert len(set(actions(1).tolist())) > 3  # epsilon = 1: uniform over the 7 actions
+
+
+def test_controller_file_round_trip_and_errors(tmp_path):
+    task = SpeedTask(SpeedTaskConfig(band=4.0))
+    controller = NFQController(untrained_q(task, seed=3), task)
+    path = controller.save(tmp_path / "controller.npz")
+    loaded = NFQController.load(path)
+    assert loaded.task.config == task.config
+    states = np.random.default_rng(0).normal(size=(20, 4)) * [3, 0.5, 40, 40]
+    assert np.array_equal(loaded.q.greedy(states), controller.q.greedy(states))
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(ValueError, match="corrupt|truncated|readable"):
+        NFQController.load(truncated)
+
+
+def test_controller_rejects_a_q_function_of_another_action_set():
+    q = untrained_q(SpeedTask(SpeedTaskConfig(action_values=(-0.1, 0.0, 0.1))), seed=0)
+    with pytest.raises(ValueError, match="action values"):
+        NFQController(q, SpeedTask())
+
+
+def test_random_controller_only_takes_actions_of_the_set():
+    task = SpeedTask()
+    c = RandomIntegratingController(task, rng=np.random.default_rng(0), hold_cycles=3)
+    c.reset(np.zeros(2))
+    us = [c(_reading(2), np.zeros(2)) for _ in range(30)]
+    steps = np.diff(np.vstack([np.zeros(2), *us]), axis=0)
+    on_set = np.isclose(steps[..., None], task.action_values).any(axis=-1)
+    assert on_set[np.abs(np.vstack(us)) < 1.0].all()

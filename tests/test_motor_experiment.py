@@ -1,0 +1,80 @@
+"""Tests for the section III experiment: the learning loop and `nfqdrive motor`."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from nfqdrive.cli import app
+from nfqdrive.control.nfq_controller import NFQController, untrained_q
+from nfqdrive.data import read_log
+from nfqdrive.evaluation.bound import bound_for_tasks
+from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
+from nfqdrive.evaluation.rollout import rollout
+from nfqdrive.evaluation.tasks import make_task_set
+from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch, relabel
+from nfqdrive.nfq import NFQConfig
+
+
+def _ratio(controller, tasks, bound):
+    return optimality_ratio(task_metrics(rollout(controller, tasks, seed=1), 5.0)
+                            .steps_outside_band, bound)
+
+
+def test_short_learning_run_beats_the_untrained_network(tmp_path):
+    config = LearningConfig(episodes=8, relabel_targets=4, seed=1,
+                            nfq=NFQConfig(epochs=150))
+    result = learn_growing_batch(config, log_path=tmp_path / "log.parquet")
+    tasks = make_task_set("air", 10, seed=7)
+    bound = bound_for_tasks(tasks, result.controller.task.action_values, 5.0)
+    untrained = NFQController(untrained_q(result.controller.task, seed=1),
+                              result.controller.task)
+    assert _ratio(result.controller, tasks, bound) < 0.8 * _ratio(untrained, tasks, bound)
+    # The log holds every recorded transition (not the relabelled copies).
+    log = read_log(tmp_path / "log.parquet")
+    assert len(log) == len(result.transitions) == 800
+    assert result.interaction_seconds == 800 * 0.033
+
+
+def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
+    result = learn_growing_batch(LearningConfig(episodes=1, nfq=NFQConfig(epochs=2)))
+    task = result.controller.task
+    data = result.transitions
+    more = relabel(data, task, 2, np.random.default_rng(0))
+    assert len(more) == 3 * len(data)
+    copy = slice(len(data), 2 * len(data))
+    assert np.array_equal(more.states[copy, [0, 1, 3]], data.states[:, [0, 1, 3]])
+    assert np.array_equal(more.actions[copy], data.actions)
+    # E is target - speed with one target per transition for s and s'
+    implied = more.states[copy, 2] + more.states[copy, 3]
+    assert np.allclose(implied, more.next_states[copy, 2] + more.next_states[copy, 3])
+    assert np.array_equal(more.costs, task.transition_cost(more.states, more.next_states))
+
+
+def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path):
+    result = CliRunner().invoke(app, [
+        "motor", "--out", str(tmp_path), "--episodes", "4", "--epochs", "20",
+        "--relabel", "1", "--curve-seeds", "2", "--eval-tasks", "3"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["transitions"] == 400
+    for key in ("interaction_seconds", "training_seconds"):
+        assert metrics[key] > 0
+    for load in ("air", "floor", "heavy"):
+        m = metrics["controllers"]["nfq"][load]
+        for key in ("optimality_ratio", "settled_fraction", "steps_outside_band",
+                    "bound_steps_outside_band"):
+            assert key in m
+        assert m["bound_steps_outside_band"] <= m["steps_outside_band"]
+    assert len(metrics["learning_curve"]["optimality_ratio"]) == 2
+    for name in ("fig5_early_learning.png", "fig6_wide_range.png", "fig7_8_setpoints.png",
+                 "learning_curve.png", "free_controller_under_load.png", "report.md",
+                 "controller.npz", "config.json"):
+        assert (tmp_path / name).exists(), name
+    NFQController.load(tmp_path / "controller.npz")
+    assert len(read_log(tmp_path / "transitions.parquet")) == 400
+
+
+def test_motor_command_rejects_an_unknown_load(tmp_path):
+    result = CliRunner().invoke(app, ["motor", "--out", str(tmp_path), "--load", "moon"])
+    assert result.exit_code != 0
