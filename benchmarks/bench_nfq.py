@@ -7,26 +7,43 @@ every multi-threaded torch op waits for a descheduled OpenMP thread and all figu
 In one process, on the same patterns and the same initial weights:
 
 1. reference: ``nn.Sequential`` eager + ``torch.optim.Rprop(lr=0.1, etas=(0.5, 1.2),
-   step_sizes=(1e-6, 50))`` (iRprop-), full batch, MSE, float32, torch's default threads;
-2. nfqdrive: ``RpropTrainer.train`` (iRprop-, float32), the path ``fit`` uses.
+   step_sizes=(1e-6, 50))`` (iRprop-), full batch, MSE, float32, with torch's default
+   threads (2 here) and with 1; the speed-up is against the faster of the two;
+2. nfqdrive: ``RpropTrainer.train`` (iRprop-, float32), the path ``fit`` uses, with 1 and
+   2 threads.
 
-Both must end at the same training error (within 1 %). Also reported: peak memory, the
-target computation (min over 7 actions for 22 500 next states, NumPy QFunction) and the
-single-state greedy decision latency of the NumPy QFunction (the 33 ms control loop's call).
+Both must end at the same training error (within 1 %). Also reported: peak memory (fresh
+process each), the target computation (min over 7 actions for 22 500 next states: fit's torch
+forward pass and the NumPy QFunction) and the single-state greedy decision latency of the
+NumPy QFunction (the 33 ms control loop's call).
 
-What was tried for the training path (measured with ``--explore``; seconds per iteration on
-this 2-core Xeon, quiet machine, reference = 0.70-0.88 s):
+What was tried for the training path (``--explore``; best of 3, seconds per iteration, this
+2-core Xeon shared with other work at load average 7-10, so absolute figures are ~2x an
+idle machine's; the ratios are what to read):
+
+    reference, torch eager + optim.Rprop, 2 threads (default)    9.87
+    reference, 1 thread                                          1.94   (best reference)
+    nfqdrive RpropTrainer, 1 thread (fit's default)              0.43   4.5x
+    nfqdrive RpropTrainer, 2 threads                             2.71
+    nfqdrive, float64, 1 thread                                  0.92
+    nfqdrive, one long-K matmul per weight gradient, 1 thread    0.58
+    nfqdrive, one long-K matmul per weight gradient, 2 threads   3.39
+    hand-written NumPy (feature-major, float32)                  6.67
+    reference under torch.compile, 2 threads (+75 s compile)    10.00
+    first nfqdrive trainer (plain sigmoid_ units), 1 thread      0.73   (measured alongside
+                                                                         the current 0.35)
 
 - kept: feature-major buffers, biases folded into the matmuls, no autograd, fused
-  ``sigmoid_backward``, one flat parameter vector with a NumPy Rprop update;
-- kept: weight gradients as 16-chunk batched matmul + sum (two threads: long-K ``mm`` with
-  a transposed operand took 145 us per call, the chunked form 46 us);
-- threads: see the table; 2 threads are faster on an idle machine, 1 thread is robust on
-  a busy one (measured 0.32 s vs 22 s for 4 000 patterns under load), so ``fit`` uses 1
-  by default;
-- lost: float64 (elementwise passes twice the bytes), plain NumPy (one thread, unfused
-  temporaries), torch.compile of the reference step (compiles for tens of seconds, then
-  only ~10 % faster: the notes measured 0.63 s).
+  ``tanh_backward``/``sigmoid_backward``, hidden units in tanh form, the output unit's
+  weights folded into tiny matrices, one flat parameter vector with a NumPy Rprop update,
+  16-chunk batched weight gradients;
+- threads: on a busy machine every multi-threaded op waits for a descheduled OpenMP
+  thread (4 000 patterns: 0.32 s with 1 thread, 22 s with 2), so ``fit`` uses 1 thread;
+  on an idle machine 2 threads were ~1.7x faster in an early prototype;
+- lost: float64 (twice the bytes per elementwise pass), plain NumPy (unfused temporaries,
+  exp overflows), torch.compile (long compiles for no gain at this size), processing the
+  patterns in L2-sized chunks (measured 1.17-1.84 ms per epoch against 1.18-1.35 ms:
+  the extra per-op overhead ate the cache gain).
 """
 
 from __future__ import annotations
@@ -116,6 +133,10 @@ def numpy_path(x: np.ndarray, t: np.ndarray, layers: list) -> Callable[[], float
     tt = t.astype(np.float32)
 
     def run() -> float:
+        with np.errstate(over="ignore"):  # exp(-z) overflows to inf for saturated units: fine
+            return train()
+
+    def train() -> float:
         ws = [np.hstack([w, b[:, None]]).astype(np.float32) for w, b in layers]
         steps = [np.full_like(w, 0.1) for w in ws]
         prev = [np.zeros_like(w) for w in ws]
