@@ -129,6 +129,7 @@ def test_append_validates_rows(tmp_path):
         with pytest.raises(ValueError, match=r"motor must be a scalar or have shape \(3,\)"):
             log.append(**good, motor=np.arange(2))
         log.append(**good)
+        log.append(np.zeros((0, 4)), [], [], np.zeros((0, 4)), [])  # nothing to add
     assert len(read_log(tmp_path / "bad.parquet")) == 3
     with pytest.raises(ValueError, match="identifier"):
         TransitionLog(tmp_path / "x.parquet", ["a b"], ACTIONS)

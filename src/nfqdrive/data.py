@@ -211,6 +211,8 @@ class TransitionLog:
                 f"states and next_states must have shape (B, {d}) for state names "
                 f"{self.state_names}, got {s.shape} and {ns.shape}"
             )
+        if b == 0:
+            return
         cols = {
             "actions": _broadcast("actions", actions, b),
             "costs": _broadcast("costs", costs, b),
