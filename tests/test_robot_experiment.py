@@ -73,7 +73,7 @@ def test_free_controller_file_is_used(tmp_path):
 
     path = tmp_path / "free.npz"
     NFQController(untrained_q(SpeedTask(), seed=5), SpeedTask()).save(path)
-    config = dataclasses.replace(TINY, compare_collections=False)
+    config = dataclasses.replace(TINY, compare_collections=False, reference_loads=())
     metrics = robot_exp.run_robot_experiment(tmp_path / "run", config, free_controller=path)
     assert metrics["baselines"]["nfq_free_motor"]["source"] == f"file {path}"
 

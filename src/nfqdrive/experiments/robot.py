@@ -71,8 +71,10 @@ class RobotExperimentConfig:
     episode_cycles: int = 150
     """Cycles per episode (the paper: 150 x 33 ms = 5 s); the robot restarts from rest at
     each episode, with a new random target per wheel (targets only set the E column)."""
-    collection: str = "levels"
-    """Kind of random driving the reported controller learns from (:data:`COLLECTIONS`)."""
+    collection: str = "delta_u"
+    """Kind of random driving the reported controller learns from (:data:`COLLECTIONS`);
+    ``delta_u`` measured best over 5 seeds (README: median optimality ratio 1.74 against
+    1.79 for ``levels``, which failed outright on one seed, and 1.87 for ``mixed``)."""
     hold_cycles: int = 1
     """``delta_u`` driving: cycles each random dU is repeated (1 = a fresh draw each cycle)."""
     level_hold: tuple[int, int] = (5, 40)
@@ -81,8 +83,9 @@ class RobotExperimentConfig:
     """Also learn from the other kind of random driving (same budget, seed) and report both."""
     iterations: int = 30
     """NFQ iterations on the pooled transitions (the paper: 30)."""
-    relabel_targets: int = 4
-    """Extra copies of every transition with other random targets (0 = the paper's method)."""
+    relabel_targets: int = 0
+    """Extra copies of every transition with other random targets (0 = the paper's method;
+    1 copy was not clearly better on the robot, 3 seeds, and costs 1.7x the training time)."""
     silent_start: bool = False
     """Bootstrap the first NFQ targets from Q_0 ~ 0 (the random start network's output unit
     driven to ~0) instead of the random network's arbitrary ~0.5."""
