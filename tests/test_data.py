@@ -86,7 +86,7 @@ def test_transitions_save_load_and_single_file(tmp_path):
     t.save(tmp_path / "t.parquet")  # replaces, with default names/values
     assert read_log(tmp_path / "t.parquet").state_names == ["x0", "x1", "x2", "x3"]
     # One part file is self-describing (header in the schema metadata).
-    part = next((tmp_path / "t.parquet").glob("part-*.parquet"))
+    (part,) = (tmp_path / "t.parquet").glob("part-*.parquet")
     single = read_log(part)
     assert len(single) == 40 and single.state_names == ["x0", "x1", "x2", "x3"]
 
@@ -149,6 +149,33 @@ def test_background_writer_flushes_without_further_appends(tmp_path):
     finally:
         log.close()
     log.close()  # idempotent
+
+
+def test_close_compacts_parts_and_a_crash_mid_compaction_duplicates_nothing(tmp_path):
+    rng = np.random.default_rng(6)
+    path = tmp_path / "c.parquet"
+    with TransitionLog(path, NAMES, ACTIONS) as log:
+        for _ in range(4):
+            log.append(**batch(rng))
+            log.flush()
+        assert len(list(path.glob("part-*.parquet"))) == 4
+        before = read_log(path).table
+    files = sorted(p.name for p in path.glob("part-*.parquet"))
+    assert files == ["part-000000-000003.parquet"]
+    assert read_log(path).table.equals(before)
+    # A crash after the range file's rename, before the singles were deleted:
+    single = path / "part-000002.parquet"
+    pq.write_table(before.slice(6, 3).replace_schema_metadata(None), single)
+    assert len(read_log(path)) == 12  # the covered single part is skipped
+    with TransitionLog(path, NAMES, ACTIONS, mode="a") as log:  # and removed on reopening
+        assert not single.exists()
+        log.append(**batch(rng))
+        log.flush()
+        log.append(**batch(rng))
+    loaded = read_log(path)
+    assert len(loaded) == 18 and loaded.column("step").tolist() == list(range(18))
+    assert sorted(p.name for p in path.glob("part-*.parquet")) == [
+        "part-000000-000003.parquet", "part-000004-000005.parquet"]
 
 
 def test_reader_ignores_temp_files_and_rejects_foreign_or_newer_logs(tmp_path):

@@ -8,6 +8,7 @@ A log is a directory ``name.parquet/`` that any Parquet reader opens as one tabl
         part-000000.parquet     rows, in the order appended; the header again in the schema
         part-000001.parquet
         .part-000002.parquet.tmp   (being written; never read)
+        part-000003-000041.parquet parts 3..41 compacted into one by close()
 
 One row per transition, columns::
 
@@ -23,7 +24,8 @@ Crash safety: ``TransitionLog`` buffers appended rows in memory and a background
 them as a new part file at least every ``flush_interval`` (1 s) seconds: to a temporary name,
 then renamed, so a part is either complete or absent. A SIGKILL or Ctrl-C therefore loses at
 most the last second of rows, and what is on disk always reads. (Against power loss as well,
-pass ``fsync=True``.)
+pass ``fsync=True``.) ``close()`` merges the session's parts into one range file; readers skip
+single parts a range covers, so a crash mid-merge cannot duplicate rows.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ LOG_VERSION = 1
 HEADER_FILE = "_nfqdrive.json"
 SCHEMA_KEY = b"nfqdrive"
 ID_COLUMNS = ("run", "episode", "step", "motor")
-_PART = re.compile(r"^part-(\d{6,})\.parquet$")
+_PART = re.compile(r"^part-(\d{6,})(?:-(\d{6,}))?\.parquet$")  # one part, or a compacted range
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -140,10 +142,14 @@ class TransitionLog:
                 header["metadata"] = {**header.get("metadata", {}), **user_meta}
             parts = _part_files(self.path)
             if parts:
-                self._next_part = int(_PART.match(parts[-1].name).group(1)) + 1
+                self._next_part = _part_range(parts[-1])[1] + 1
                 self._rows_on_disk = sum(pq.ParquetFile(p).metadata.num_rows for p in parts)
             for tmp in self.path.glob(".part-*.tmp"):  # left by a crash mid-write
                 tmp.unlink(missing_ok=True)
+            kept = set(parts)  # single parts a range covers: left by a crash mid-compaction
+            for stale in [p for p in self.path.iterdir() if _PART.match(p.name)]:
+                if stale not in kept:
+                    stale.unlink()
         else:
             header = {
                 "format": LOG_FORMAT,
@@ -310,7 +316,8 @@ class TransitionLog:
             return self._rows_on_disk + self._buffered_rows
 
     def close(self) -> None:
-        """Write the buffered rows and stop the background writer; safe to call twice."""
+        """Write the buffered rows, stop the background writer and compact this session's
+        part files into one; safe to call twice."""
         if self._closed:
             return
         self._closed = True
@@ -318,6 +325,29 @@ class TransitionLog:
         self._thread.join()
         self._write_buffer()
         self._raise_pending()
+        self._compact()
+
+    def _compact(self) -> None:
+        # One file per second adds up (an hour: 3 600 parts, ~10 s to read). Merge the
+        # single parts into part-<first>-<last>.parquet, written under a temporary name and
+        # renamed; readers skip single parts a range covers, so a crash between the rename
+        # and the deletions below leaves no duplicates.
+        singles = [p for p in _part_files(self.path) if _PART.match(p.name).group(2) is None]
+        if len(singles) < 2:
+            return
+        first, last = _part_range(singles[0])[0], _part_range(singles[-1])[0]
+        name = f"part-{first:06d}-{last:06d}.parquet"
+        tmp = self.path / f".{name}.tmp"
+        with pq.ParquetWriter(tmp, self.schema) as writer:
+            for part in singles:
+                writer.write_table(pq.read_table(part).cast(self.schema))
+        if self.fsync:
+            _fsync(tmp)
+        os.replace(tmp, self.path / name)
+        if self.fsync:
+            _fsync(self.path)
+        for part in singles:
+            part.unlink()
 
     def __enter__(self) -> TransitionLog:
         return self
@@ -488,9 +518,20 @@ def _header_from_schema(schema: pa.Schema, where: Path) -> dict[str, Any]:
     return _check_header(json.loads(raw), where)
 
 
+def _part_range(part: Path) -> tuple[int, int]:
+    m = _PART.match(part.name)
+    first = int(m.group(1))
+    return first, int(m.group(2)) if m.group(2) is not None else first
+
+
 def _part_files(path: Path) -> list[Path]:
+    """The log's part files in order, without single parts a compacted range covers."""
     parts = [p for p in path.iterdir() if _PART.match(p.name)]
-    return sorted(parts, key=lambda p: int(_PART.match(p.name).group(1)))
+    ranges = [_part_range(p) for p in parts if _PART.match(p.name).group(2) is not None]
+    kept = [p for p in parts
+            if _PART.match(p.name).group(2) is not None
+            or not any(a <= _part_range(p)[0] <= b for a, b in ranges)]
+    return sorted(kept, key=_part_range)
 
 
 def _remove_log(path: Path) -> None:
