@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/nfqdrive curve --out $(OUT)/fig4
+	$(BIN)/nfqdrive reproduce --out $(OUT)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run_all

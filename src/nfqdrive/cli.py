@@ -99,6 +99,29 @@ def motor(
     typer.echo(f"wrote {out / 'report.md'}")
 
 
+@app.command()
+def reproduce(
+    out: OutDir = Path("runs/reproduce"),
+    curve_seeds: Annotated[
+        int, typer.Option(min=0, help="Seeds of the section III learning curve.")
+    ] = 5,
+    pid_budget: Annotated[
+        int, typer.Option(min=2, help="Candidate gain sets per PID tuning run.")
+    ] = 1200,
+) -> None:
+    """The whole paper on the simulators: fig. 4, section III, fig. 9 and section IV into
+    OUT/{fig4,motor,pid,robot}/, with OUT/report.md putting each claim of the paper beside
+    the measured figure and OUT/summary.json (claims and wall times in s)."""
+    from nfqdrive.experiments.motor import MotorExperimentConfig
+    from nfqdrive.experiments.reproduce import run_reproduce
+
+    summary = run_reproduce(out, motor=MotorExperimentConfig(curve_seeds=curve_seeds),
+                            pid_budget=pid_budget, progress=typer.echo)
+    for row in summary["claims"]:
+        typer.echo(f"- {row['claim']}\n    nfqdrive: {row['nfqdrive']}")
+    typer.echo(f"wall time {summary['timings_s']['total']:.0f} s; wrote {out / 'report.md'}")
+
+
 def _register_commands() -> None:
     from nfqdrive.experiments.pid import register as register_pid
     from nfqdrive.export.commands import register as register_export

@@ -25,8 +25,9 @@ from nfqdrive.plants.dc_motor import LOADS, MotorParams
 class MotorExperimentConfig:
     """What ``nfqdrive motor`` runs (defaults: the paper's section III plus evaluation)."""
 
-    learning: LearningConfig = field(default_factory=LearningConfig)
-    """The growing-batch learning run (load, episodes, NFQ settings, seed)."""
+    learning: LearningConfig = field(default_factory=lambda: LearningConfig(relabel_targets=9))
+    """The growing-batch learning run (load, episodes, NFQ settings, seed); the paper's
+    settings plus 9 relabelled copies of each transition (measured: README)."""
     eval_tasks: int = 20
     """Evaluation tasks per load condition (a chain of set-point changes)."""
     eval_seed: int = 1000
@@ -114,7 +115,9 @@ def run_motor_experiment(
             "steps_outside_band": int(bound.sum()), "optimality_ratio": 1.0,
             "settled_fraction": 1.0}
         bang = bang_bang_steps(tasks, band, params)
-        metrics["bang_bang_steps_outside_band"][load] = float(np.sum(bang))
+        # full duty can chatter around a low target forever: count those tasks apart
+        metrics["bang_bang_steps_outside_band"][load] = float(np.sum(bang[np.isfinite(bang)]))
+        metrics.setdefault("bang_bang_never_entered", {})[load] = int(np.sum(~np.isfinite(bang)))
 
     say("figures")
     paths = {}

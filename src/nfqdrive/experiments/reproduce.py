@@ -1,0 +1,146 @@
+"""The whole paper on the simulators into one run folder, with claims beside measured figures."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from nfqdrive.experiments.curve import compute_curve, write_curve
+from nfqdrive.experiments.motor import MotorExperimentConfig, run_motor_experiment
+
+
+def _fmt(value, digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return "inf" if value == float("inf") else f"{value:.{digits}f}"
+    return str(value)
+
+
+def run_reproduce(out_dir: Path, *, motor: MotorExperimentConfig | None = None,
+                  robot=None, pid_budget: int = 1200, pid_tasks: int = 20,
+                  progress: Callable[[str], None] | None = None) -> dict:
+    """Fig. 4, section III, fig. 9 and section IV into ``out_dir``; returns the summary.
+
+    Sub-folders: ``fig4/``, ``motor/``, ``pid/``, ``robot/``; ``report.md`` and
+    ``summary.json`` at the top put each claim of the paper beside the measured figure.
+    """
+    from nfqdrive.experiments.pid import run_pid_experiment
+
+    say = progress or (lambda message: None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+
+    say("fig. 4: steady-state curves")
+    t0 = time.perf_counter()
+    curve = compute_curve()
+    write_curve(curve, out_dir / "fig4")
+    timings["fig4"] = time.perf_counter() - t0
+
+    say("section III: learning on the simulated motor")
+    t0 = time.perf_counter()
+    motor_metrics = run_motor_experiment(out_dir / "motor", motor, progress=say)
+    timings["motor"] = time.perf_counter() - t0
+    controller_path = out_dir / "motor" / "controller.npz"
+
+    say("fig. 9: PID baselines")
+    t0 = time.perf_counter()
+    pid_metrics = run_pid_experiment(out_dir / "pid", nfq=controller_path,
+                                     tuning_budget=pid_budget, tasks_per_load=pid_tasks,
+                                     progress=say)
+    timings["pid"] = time.perf_counter() - t0
+
+    robot_metrics = None
+    try:
+        from nfqdrive.experiments.robot import run_robot_experiment
+    except ImportError:
+        run_robot_experiment = None
+    if run_robot_experiment is not None:
+        say("section IV: learning on the robot")
+        t0 = time.perf_counter()
+        robot_metrics = run_robot_experiment(out_dir / "robot", robot,
+                                             free_controller=controller_path, progress=say)
+        timings["robot"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - start
+
+    summary = {"timings_s": timings, "claims": claims(curve, motor_metrics, pid_metrics,
+                                                      robot_metrics)}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    (out_dir / "report.md").write_text(render(summary))
+    return summary
+
+
+def claims(curve, motor: dict, pid: dict, robot: dict | None) -> list[dict]:
+    """(claim, paper, nfqdrive) rows."""
+    rows = []
+    rows.append({
+        "claim": "Fig. 4: the steady-state curve is nonlinear and changes drastically under load",
+        "paper": "qualitative (three curves)",
+        "nfqdrive": "nonlinearity (max deviation from a line / max speed): " + ", ".join(
+            f"{k} {curve.nonlinearity(k):.2f}" for k in curve.speeds) + "; max speed " +
+            ", ".join(f"{k} {abs(v).max():.0f} rad/s" for k, v in curve.speeds.items()),
+    })
+    own = motor["controllers"]["nfq"][motor["trained_on"]]
+    rows.append({
+        "claim": "Sec. III: a well-performing controller from 60 episodes = 6000 transitions "
+                 "= 198 s",
+        "paper": "6000 transitions, 198 s; 'fast and accurate'",
+        "nfqdrive": f"{motor['transitions']} transitions, {motor['interaction_seconds']:.0f} s; "
+                    f"optimality ratio {_fmt(own['optimality_ratio'])}, settled "
+                    f"{_fmt(own['settled_fraction'])} on load {motor['trained_on']}",
+    })
+    if "learning_curve" in motor:
+        lc = motor["learning_curve"]
+        rows.append({
+            "claim": "Sec. III: learning works from scratch (over seeds)",
+            "paper": "one run shown",
+            "nfqdrive": f"median final optimality ratio {_fmt(lc['final_median_ratio'])} over "
+                        f"{len(lc['final_settled_all'])} seeds; all tasks settled in "
+                        f"{sum(lc['final_settled_all'])} seeds",
+        })
+    shortfall = motor.get("section_iv_shortfall", {})
+    rows.append({
+        "claim": "Sec. IV: the free-motor controller settles below the target under load",
+        "paper": "'much below the desired target speed'",
+        "nfqdrive": "mean shortfall in the last 20 cycles: " + ", ".join(
+            f"{k} {v:.1f} rad/s" for k, v in shortfall.items()),
+    })
+    fig9 = pid.get("fig9", {}).get("controllers", {})
+    if fig9:
+        rows.append({
+            "claim": "Fig. 9: a linear PID overshoots at -28 rad/s and is slow to -82 rad/s; "
+                     "the RL controller is fast on both",
+            "paper": "qualitative",
+            "nfqdrive": "see pid/report.md; steps outside band on air: " + ", ".join(
+                f"{name} {_fmt(v.get('air', {}).get('steps_outside_band'))}"
+                for name, v in fig9.items() if isinstance(v, dict)),
+        })
+    if robot is not None:
+        ctrl = robot.get("controllers", {})
+        rows.append({
+            "claim": "Sec. IV: 22 500 random transitions (250 s) and 30 NFQ iterations give a "
+                     "controller that regulates every wheel fast and accurately",
+            "paper": "22 500 transitions, 250 s, 30 iterations",
+            "nfqdrive": f"{robot.get('transitions')} transitions, "
+                        f"{_fmt(robot.get('interaction_seconds'), 0)} s, "
+                        f"{robot.get('nfq_iterations')} iterations; " + ", ".join(
+                            f"{name}: ratio {_fmt(m.get('optimality_ratio'))}, settled "
+                            f"{_fmt(m.get('settled_fraction'))}" for name, m in ctrl.items()
+                            if isinstance(m, dict)),
+        })
+    return rows
+
+
+def render(summary: dict) -> str:
+    """Markdown report of a reproduce run."""
+    lines = ["# nfqdrive reproduce: the paper on the simulators", "",
+             "| claim | paper | nfqdrive |", "|---|---|---|"]
+    for row in summary["claims"]:
+        lines.append(f"| {row['claim']} | {row['paper']} | {row['nfqdrive']} |")
+    lines += ["", "Details: `fig4/curve.png`, `motor/report.md`, `pid/report.md`, "
+              "`robot/report.md`.", "", "Wall time (s): " + ", ".join(
+                  f"{k} {v:.0f}" for k, v in summary["timings_s"].items()), ""]
+    return "\n".join(lines)
