@@ -82,7 +82,9 @@ class RobotExperimentConfig:
     compare_collections: bool = True
     """Also learn from the other kind of random driving (same budget, seed) and report both."""
     iterations: int = 30
-    """NFQ iterations on the pooled transitions (the paper: 30)."""
+    """NFQ iterations on the pooled transitions (the paper: 30). Measured over seeds 0-7:
+    40 iterations gave a median optimality ratio of 1.75 against 1.80 and every task settled
+    in 5 of 8 seeds against 2 of 8 - better, not decisively; the paper's value stays."""
     relabel_targets: int = 0
     """Extra copies of every transition with other random targets (0 = the paper's method;
     1 copy was not clearly better on the robot, 3 seeds, and costs 1.7x the training time)."""
