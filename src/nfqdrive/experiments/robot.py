@@ -72,9 +72,10 @@ class RobotExperimentConfig:
     """Cycles per episode (the paper: 150 x 33 ms = 5 s); the robot restarts from rest at
     each episode, with a new random target per wheel (targets only set the E column)."""
     collection: str = "delta_u"
-    """Kind of random driving the reported controller learns from (:data:`COLLECTIONS`);
-    ``delta_u`` measured best over 5 seeds (README: median optimality ratio 1.74 against
-    1.79 for ``levels``, which failed outright on one seed, and 1.87 for ``mixed``)."""
+    """Kind of random driving the reported controller learns from (:data:`COLLECTIONS`).
+    ``delta_u`` measured best: without relabelling over seeds 0-4, median optimality ratio
+    1.74 against 1.79 for ``levels`` (which failed outright on seed 0: 15.6) and 1.87 for
+    ``mixed``; with 4 relabelled copies on seed 0: 1.66, 1.75, 1.73."""
     hold_cycles: int = 1
     """``delta_u`` driving: cycles each random dU is repeated (1 = a fresh draw each cycle)."""
     level_hold: tuple[int, int] = (5, 40)
@@ -85,9 +86,11 @@ class RobotExperimentConfig:
     """NFQ iterations on the pooled transitions (the paper: 30). Measured over seeds 0-7:
     40 iterations gave a median optimality ratio of 1.75 against 1.80 and every task settled
     in 5 of 8 seeds against 2 of 8 - better, not decisively; the paper's value stays."""
-    relabel_targets: int = 0
-    """Extra copies of every transition with other random targets (0 = the paper's method;
-    1 copy was not clearly better on the robot, 3 seeds, and costs 1.7x the training time)."""
+    relabel_targets: int = 4
+    """Extra copies of every transition with other random targets (0 = the paper's method).
+    Measured on seeds 0, 3, 4, 6, 7: 4 copies gave optimality ratios 1.61-1.69 (median 1.66)
+    where none gave 1.70-3.24 (median 2.07), for 3.3x the training time (~40 s against
+    ~12 s here); 2 copies: no clear gain on seeds 3, 6, 7."""
     silent_start: bool = False
     """Bootstrap the first NFQ targets from Q_0 ~ 0 (the random start network's output unit
     driven to ~0) instead of the random network's arbitrary ~0.5."""
