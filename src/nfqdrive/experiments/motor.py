@@ -18,6 +18,7 @@ from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet, make_task_set, sequence_task
 from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch
+from nfqdrive.experiments.reporting import fmt, json_default
 from nfqdrive.plants.dc_motor import LOADS, MotorParams
 
 
@@ -151,7 +152,7 @@ def run_motor_experiment(
             np.array(curve["optimality_ratio"]),
             f"Learning curve on {learning.load!r} ({config.curve_seeds} seeds)")
 
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json))
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default))
     (out_dir / "report.md").write_text(render_report(metrics, config, paths, out_dir))
     return metrics
 
@@ -178,22 +179,6 @@ def learning_curve(learning: LearningConfig, config: MotorExperimentConfig,
     return {"transitions": transitions, "optimality_ratio": ratios, "settled_fraction": settled,
             "final_median_ratio": float(np.median(final)),
             "final_settled_all": [s[-1] == 1.0 for s in settled]}
-
-
-def _json(value):
-    if isinstance(value, np.integer | np.floating):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(type(value).__name__)
-
-
-def _fmt(value, digits=2) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return "inf" if value == float("inf") else f"{value:.{digits}f}"
-    return str(value)
 
 
 def render_report(metrics: dict, config: MotorExperimentConfig, paths: dict,
@@ -227,9 +212,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, paths: dict,
     for load, m in metrics["controllers"]["nfq"].items():
         lines.append(
             f"| {load} | {m['steps_outside_band']} | {m['bound_steps_outside_band']} | "
-            f"{_fmt(m['optimality_ratio'])} | {_fmt(m['settled_fraction'])} | "
-            f"{_fmt(m['max_overshoot'], 1)} | {_fmt(m['mean_shortfall'], 1)} | "
-            f"{_fmt(metrics['bang_bang_steps_outside_band'][load], 0)} |")
+            f"{fmt(m['optimality_ratio'])} | {fmt(m['settled_fraction'])} | "
+            f"{fmt(m['max_overshoot'], 1)} | {fmt(m['mean_shortfall'], 1)} | "
+            f"{fmt(metrics['bang_bang_steps_outside_band'][load], 0)} |")
     lines += ["", "Mean shortfall > 0: the wheel settles below its target (in magnitude) - "
               "the paper's section IV observation for a controller learned on the free wheel "
               "and run under load.", ""]
@@ -237,7 +222,7 @@ def render_report(metrics: dict, config: MotorExperimentConfig, paths: dict,
         lc_m = metrics["learning_curve"]
         lines += ["## Learning curve", "",
                   f"Median final optimality ratio over {config.curve_seeds} seeds: "
-                  f"{_fmt(lc_m['final_median_ratio'])}; all tasks settled in "
+                  f"{fmt(lc_m['final_median_ratio'])}; all tasks settled in "
                   f"{sum(lc_m['final_settled_all'])} of {config.curve_seeds} seeds.", ""]
     lines += ["## Figures", ""]
     for name, path in paths.items():

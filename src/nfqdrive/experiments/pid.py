@@ -38,6 +38,7 @@ from nfqdrive.control.pid import PID, IntegratingPID, InverseSteadyState, PIDGai
 from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
+from nfqdrive.experiments.reporting import fmt, json_default
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
 
 #: Load conditions of the comparison, in the order of figures and tables.
@@ -776,7 +777,7 @@ def run_pid_experiment(
                  "controllers": fig9},
     }
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False,
-                                                     default=_json_default))
+                                                     default=json_default))
     (out_dir / "report.md").write_text(render_report(result))
     _progress(progress, f"wrote {out_dir / 'fig9.png'}, report.md, metrics.json")
     return result
@@ -787,24 +788,7 @@ def _finite(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def _json_default(value):
-    if isinstance(value, np.integer | np.floating):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON-serialisable: {type(value)}")
-
-
 # ------------------------------------------------------------------ report
-def _fmt(value, digits: int = 2) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        if math.isinf(value):
-            return "inf"
-        return f"{value:.{digits}f}"
-    return str(value)
-
 
 def _pid_names(result: dict) -> list[str]:
     return [name for name in result["setup"]["variants"]]
@@ -857,8 +841,8 @@ def fig9_statements(result: dict) -> list[str]:
         lines.append(
             f"Load {load}: pid_joint overshoots -28 rad/s by {pid['overshoot_first']:.1f} rad/s "
             f"({overshoot}; NFQ {nfq['overshoot_first']:.1f}) and reaches -82 rad/s "
-            f"{_fmt(reach_pid)} s after the change ({slower}: NFQ {_fmt(reach_nfq)} s; "
-            f"u = -1 at once: {_fmt(limit)} s); cycles outside the band "
+            f"{fmt(reach_pid)} s after the change ({slower}: NFQ {fmt(reach_nfq)} s; "
+            f"u = -1 at once: {fmt(limit)} s); cycles outside the band "
             f"{pid['steps_outside_band']} vs NFQ {nfq['steps_outside_band']} (bound "
             f"{fig9['bound'][load]['steps_outside_band']})."
         )
@@ -873,7 +857,7 @@ def bound_statements(result: dict, section: str = "controllers") -> list[str]:
     for name in _pid_names(result):
         ratios = {load: metrics[name][load]["optimality_ratio"] for load in loads}
         near = [ld for ld, r in ratios.items() if r is not None and r <= 1.05]
-        text = ", ".join(f"{ld} {_fmt(r)}" for ld, r in ratios.items())
+        text = ", ".join(f"{ld} {fmt(r)}" for ld, r in ratios.items())
         line = f"{name}: optimality ratio {text}"
         if near:
             line += f"; at the bound (<= 1.05) on {', '.join(near)}"
@@ -943,10 +927,10 @@ def render_report(result: dict) -> str:
         for load in loads:
             f = fig9[name][load]
             out.append(f"| {name} | {load} | {f['steps_outside_band']} | "
-                       f"{f['overshoot_first']:.1f} | {_fmt(f['time_to_reach_second_s'])} | "
+                       f"{f['overshoot_first']:.1f} | {fmt(f['time_to_reach_second_s'])} | "
                        f"{f['steady_state_error_second']:.2f} |")
     for load in loads:
-        limit = _fmt(fig9["bound"][load].get("bang_bang_reach_second_s"))
+        limit = fmt(fig9["bound"][load].get("bang_bang_reach_second_s"))
         out.append(f"| bound | {load} | {fig9['bound'][load]['steps_outside_band']} | - | "
                    f"{limit} (u = -1 at once) | - |")
     out += ["", *[f"- {line}" for line in fig9_statements(result)]]
@@ -969,9 +953,9 @@ def _metrics_table(metrics: dict, loads: Sequence[str], setup: dict) -> list[str
         cells = []
         for load in [*loads, "all"]:
             m = metrics[name][load]
-            cell = f"{m['steps_outside_band']} ({_fmt(m['optimality_ratio'])})"
+            cell = f"{m['steps_outside_band']} ({fmt(m['optimality_ratio'])})"
             if m.get("settled_fraction") is not None:
-                cell += f" / {m['settled_fraction']:.2f} / {_fmt(m['overshoot'], 1)}"
+                cell += f" / {m['settled_fraction']:.2f} / {fmt(m['overshoot'], 1)}"
             cells.append(cell)
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return rows

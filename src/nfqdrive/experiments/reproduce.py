@@ -9,14 +9,7 @@ from pathlib import Path
 
 from nfqdrive.experiments.curve import compute_curve, write_curve
 from nfqdrive.experiments.motor import MotorExperimentConfig, run_motor_experiment
-
-
-def _fmt(value, digits: int = 2) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return "inf" if value == float("inf") else f"{value:.{digits}f}"
-    return str(value)
+from nfqdrive.experiments.reporting import fmt
 
 
 def run_reproduce(out_dir: Path, *, motor: MotorExperimentConfig | None = None,
@@ -89,15 +82,15 @@ def claims(curve, motor: dict, pid: dict, robot: dict | None) -> list[dict]:
                  "= 198 s",
         "paper": "6000 transitions, 198 s; 'fast and accurate'",
         "nfqdrive": f"{motor['transitions']} transitions, {motor['interaction_seconds']:.0f} s; "
-                    f"optimality ratio {_fmt(own['optimality_ratio'])}, settled "
-                    f"{_fmt(own['settled_fraction'])} on load {motor['trained_on']}",
+                    f"optimality ratio {fmt(own['optimality_ratio'])}, settled "
+                    f"{fmt(own['settled_fraction'])} on load {motor['trained_on']}",
     })
     if "learning_curve" in motor:
         lc = motor["learning_curve"]
         rows.append({
             "claim": "Sec. III: learning works from scratch (over seeds)",
             "paper": "one run shown",
-            "nfqdrive": f"median final optimality ratio {_fmt(lc['final_median_ratio'])} over "
+            "nfqdrive": f"median final optimality ratio {fmt(lc['final_median_ratio'])} over "
                         f"{len(lc['final_settled_all'])} seeds; all tasks settled in "
                         f"{sum(lc['final_settled_all'])} seeds",
         })
@@ -115,7 +108,7 @@ def claims(curve, motor: dict, pid: dict, robot: dict | None) -> list[dict]:
                      "the RL controller is fast on both",
             "paper": "qualitative",
             "nfqdrive": "see pid/report.md; steps outside band on air: " + ", ".join(
-                f"{name} {_fmt(v.get('air', {}).get('steps_outside_band'))}"
+                f"{name} {fmt(v.get('air', {}).get('steps_outside_band'))}"
                 for name, v in fig9.items() if isinstance(v, dict)),
         })
     if robot is not None:
@@ -125,10 +118,10 @@ def claims(curve, motor: dict, pid: dict, robot: dict | None) -> list[dict]:
                      "controller that regulates every wheel fast and accurately",
             "paper": "22 500 transitions, 250 s, 30 iterations",
             "nfqdrive": f"{robot.get('transitions')} transitions, "
-                        f"{_fmt(robot.get('interaction_seconds'), 0)} s, "
+                        f"{fmt(robot.get('interaction_seconds'), 0)} s, "
                         f"{robot.get('nfq_iterations')} iterations; " + ", ".join(
-                            f"{name}: ratio {_fmt(m.get('optimality_ratio'))}, settled "
-                            f"{_fmt(m.get('settled_fraction'))}" for name, m in ctrl.items()
+                            f"{name}: ratio {fmt(m.get('optimality_ratio'))}, settled "
+                            f"{fmt(m.get('settled_fraction'))}" for name, m in ctrl.items()
                             if isinstance(m, dict)),
         })
     return rows

@@ -50,6 +50,7 @@ from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
 from nfqdrive.experiments.learning import LearningConfig, relabel
+from nfqdrive.experiments.reporting import fmt, json_default
 from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed, wheel_speeds
 
@@ -733,7 +734,7 @@ def run_robot_experiment(
     say("figures")
     plot_fig10(out_dir / "fig10.png", runs, band)
     plot_commands(out_dir / "commands.png", runs["nfq_robot"][1:], band)
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json))
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default))
     (out_dir / "report.md").write_text(render_report(metrics, config))
     return metrics
 
@@ -750,14 +751,6 @@ def _collection_entry(learned: dict, summary: dict) -> dict:
             "optimality_ratio": summary["optimality_ratio"],
             "settled_fraction": summary["settled_fraction"],
             "body_speed_rmse": summary["body_speed_rmse"]}
-
-
-def _json(value):
-    if isinstance(value, np.integer | np.floating):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(type(value).__name__)
 
 
 # ------------------------------------------------------------------ figures
@@ -843,13 +836,6 @@ def plot_commands(path: Path, runs: list[DriveRun], band: float) -> Path:
 
 
 # ------------------------------------------------------------------ report
-def _fmt(value, digits: int = 2) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        return "inf" if value == float("inf") else f"{value:.{digits}f}"
-    return str(value)
-
 
 def _rmse(value: dict | None) -> str:
     if value is None:
@@ -892,14 +878,14 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
     for name in CONTROLLER_NAMES:
         m = c[name]
         lines.append(
-            f"| {name} | {m['steps_outside_band']} | {_fmt(m['optimality_ratio'])} | "
-            f"{_fmt(m['settled_fraction'])} | {m['unsettled_tasks']} | "
-            f"{_fmt(m['max_overshoot'], 1)} | {_fmt(m['mean_steady_state_error'], 2)} | "
+            f"| {name} | {m['steps_outside_band']} | {fmt(m['optimality_ratio'])} | "
+            f"{fmt(m['settled_fraction'])} | {m['unsettled_tasks']} | "
+            f"{fmt(m['max_overshoot'], 1)} | {fmt(m['mean_steady_state_error'], 2)} | "
             f"{_rmse(m['body_speed_rmse'])} |")
     lines.append(f"| bound (APPROXIMATION: single drive, `{config.bound_load}` load) | "
                  f"{c['bound']['steps_outside_band']} | 1.00 | - | - | - | - | - |")
     for load, steps in c["bound"]["reference_loads"].items():
-        ratios = ", ".join(f"{name} {_fmt(c[name]['ratio_against_reference_loads'][load])}"
+        ratios = ", ".join(f"{name} {fmt(c[name]['ratio_against_reference_loads'][load])}"
                            for name in CONTROLLER_NAMES)
         lines += ["", f"Reference: the same bound under the `{load}` load: {steps} steps; "
                   f"ratios against it: {ratios}."]
@@ -923,7 +909,7 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
     ]
     for name in CONTROLLER_NAMES:
         m = metrics["fig10"][name]
-        lines.append(f"| {name} | {m['steps_outside_band']} | {_fmt(m['settled_fraction'])} | "
+        lines.append(f"| {name} | {m['steps_outside_band']} | {fmt(m['settled_fraction'])} | "
                      f"{_rmse(m['body_speed_rmse'])} |")
     lines += [f"| bound (approximation) | {metrics['fig10']['bound']['steps_outside_band']} "
               "| - | - |", "",
@@ -932,8 +918,8 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
               "| mean abs U | U at a limit | mean abs speed (rad/s) |",
               "|---|---|---|---|---|---|---|"]
     for kind, m in metrics["collection_comparison"].items():
-        lines.append(f"| {kind} | {_fmt(m['optimality_ratio'])} | "
-                     f"{_fmt(m['settled_fraction'])} | {_rmse(m['body_speed_rmse'])} | "
+        lines.append(f"| {kind} | {fmt(m['optimality_ratio'])} | "
+                     f"{fmt(m['settled_fraction'])} | {_rmse(m['body_speed_rmse'])} | "
                      f"{m['u_abs_mean']:.2f} | {m['u_at_limit_fraction']:.0%} | "
                      f"{m['speed_abs_mean']:.1f} |")
     lines += ["", "`delta_u`: uniformly random dU through the integrating output "
@@ -969,8 +955,8 @@ def register(app: typer.Typer) -> None:
                                       progress=lambda m: typer.echo(m, err=True))
         for name in CONTROLLER_NAMES:
             m = result[name]
-            typer.echo(f"{name}: optimality ratio {_fmt(m['optimality_ratio'])}, settled "
-                       f"{_fmt(m['settled_fraction'])}, body RMSE {_rmse(m['body_speed_rmse'])}")
+            typer.echo(f"{name}: optimality ratio {fmt(m['optimality_ratio'])}, settled "
+                       f"{fmt(m['settled_fraction'])}, body RMSE {_rmse(m['body_speed_rmse'])}")
         typer.echo(f"wrote {out / 'report.md'}")
 
     app.command("robot")(robot)
