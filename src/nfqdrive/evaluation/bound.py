@@ -238,19 +238,23 @@ def bound_for_tasks(
 def bang_bang_steps(
     tasks: TaskSet, band: float, params: MotorParams | None = None
 ) -> np.ndarray:
-    """Decisions outside the band before first entry with |u| = 1 at once (no integrator).
+    """Decisions before the speed first reaches the band with |u| = 1 at once (no integrator).
 
     The physical limit of the actuator without the integrating output's rate limit: full duty
-    towards the target from the first decision, counted until the reading first enters the band
-    (holding is not required). inf where the band is never entered within the horizon.
+    towards the first target from the first decision, held, counted until the reading is
+    inside the band or has passed the target (a fast wheel can jump across the band within
+    one cycle). Holding is not required, so this is a lower bound on reaching only.
     """
     p = (params if params is not None else MotorParams()).noise_free().replace(latency_cycles=0)
     motor = DCMotor(p, n_motors=tasks.n_tasks, load=list(tasks.loads))
     reading = motor.reset(seed=0, speed=tasks.initial_speed, u=tasks.initial_u)
+    direction = np.sign(tasks.targets[:, 0] - tasks.initial_speed)
     result = np.full(tasks.n_tasks, np.inf)
     for t in range(tasks.cycles):
-        error = tasks.targets[:, t] - reading.speed
-        entered = (np.abs(error) < band) & ~np.isfinite(result)
-        result[entered] = t
-        reading = motor.step(np.sign(error))
+        error = tasks.targets[:, 0] - reading.speed
+        reached = ((np.abs(error) < band) | (np.sign(error) != direction)) & ~np.isfinite(result)
+        result[reached] = t
+        if np.all(np.isfinite(result)):
+            break
+        reading = motor.step(direction)
     return result
