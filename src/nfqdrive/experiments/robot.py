@@ -49,7 +49,7 @@ from nfqdrive.evaluation.bound import bound_for_tasks
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
-from nfqdrive.experiments.learning import LearningConfig, relabel
+from nfqdrive.experiments.learning import LearningConfig, relabel, silent_copy
 from nfqdrive.experiments.reporting import fmt, json_default
 from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed, wheel_speeds
@@ -305,20 +305,8 @@ def train(data: Transitions, task: SpeedTask, config: RobotExperimentConfig,
     q0 = untrained_q(task, seed=config.seed, hidden=config.nfq.hidden,
                      init_range=config.nfq.init_range)
     if config.silent_start:
-        q0 = _silent(q0)
+        q0 = silent_copy(q0, q0.target_scale)
     return fit(patterns, task.action_values, config.nfq, config.iterations, q=q0)
-
-
-def _silent(q: QFunction) -> QFunction:
-    """``q`` with output weights 0 and bias -8: Q ~ 3e-4 everywhere, same input scaling.
-
-    With gamma = 0.95 a start value of ~0.5 still biases the targets by 0.5 * 0.95^30 = 0.11
-    after 30 iterations, half the largest true Q (c / (1 - gamma) = 0.2).
-    """
-    layers = [(w.copy(), b.copy()) for w, b in q.layers]
-    layers[-1] = (np.zeros_like(layers[-1][0]), np.full_like(layers[-1][1], -8.0))
-    return QFunction(layers, q.activations, q.action_values, input_offset=q.input_offset,
-                     input_scale=q.input_scale, target_scale=q.target_scale, config=q.config)
 
 
 # ------------------------------------------------------------------ commands
