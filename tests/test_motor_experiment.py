@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from nfqdrive.cli import app
@@ -12,7 +13,12 @@ from nfqdrive.evaluation.bound import bound_for_tasks
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import rollout
 from nfqdrive.evaluation.tasks import make_task_set
-from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch, relabel
+from nfqdrive.experiments.learning import (
+    LearningConfig,
+    hold_transitions,
+    learn_growing_batch,
+    relabel,
+)
 from nfqdrive.nfq import NFQConfig
 
 
@@ -49,6 +55,26 @@ def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
     implied = more.states[copy, 2] + more.states[copy, 3]
     assert np.allclose(implied, more.next_states[copy, 2] + more.next_states[copy, 3])
     assert np.array_equal(more.costs, task.transition_cost(more.states, more.next_states))
+
+
+def test_hold_patterns_are_zero_cost_self_loops_under_the_hold_action_inside_the_band():
+    result = learn_growing_batch(LearningConfig(episodes=1, nfq=NFQConfig(epochs=2)))
+    task = result.controller.task
+    data = result.transitions
+    hold = hold_transitions(data, task, 500, np.random.default_rng(0))
+    assert len(hold) == 500
+    assert np.all(task.action_values[hold.actions] == 0.0)
+    assert np.all(hold.costs == 0.0)
+    assert np.array_equal(hold.next_states, hold.states)
+    assert not hold.terminal.any()
+    assert np.all(np.abs(hold.states[:, 2]) <= task.config.band / 2)
+    # The other state columns are recorded ones.
+    recorded = {tuple(row) for row in data.states[:, [0, 1, 3]]}
+    assert all(tuple(row) in recorded for row in hold.states[:, [0, 1, 3]])
+    # The learning loop runs with them.
+    learn_growing_batch(LearningConfig(episodes=2, hold_patterns=0.5, nfq=NFQConfig(epochs=2)))
+    with pytest.raises(ValueError):
+        LearningConfig(hold_patterns=-0.1)
 
 
 def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path):

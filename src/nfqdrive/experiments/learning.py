@@ -41,6 +41,12 @@ class LearningConfig:
     than uniform over the range: precision matters where the speed is close to its target."""
     hint_to_goal: float = 0.0
     """Fraction of hint-to-goal patterns (states inside the band, target 0); 0 = off."""
+    hold_patterns: float = 0.0
+    """Artificial "hold" transitions per NFQ call, as a fraction of the pattern set; 0 = off
+    (the paper's method). Each takes a recorded state, moves it inside the band (E uniform in
+    +-band/2) and adds (s, dU = 0, cost 0, s' = s): a self-loop teaching that only holding U
+    at the goal costs nothing. Unlike ``hint_to_goal`` (random actions with target 0, wrong
+    here since a +-0.3 step leaves the band) it needs the action 0.0 in ``task``."""
     task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
     """The control task (actions dU, band, cost c, episode length, target range)."""
     nfq: NFQConfig = field(default_factory=NFQConfig)
@@ -57,6 +63,10 @@ class LearningConfig:
             raise ValueError("relabel_near_fraction must be in [0, 1]")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
+        if self.hold_patterns < 0:
+            raise ValueError(f"hold_patterns must be >= 0, got {self.hold_patterns}")
+        if self.hold_patterns > 0 and 0.0 not in self.task.action_values:
+            raise ValueError("hold_patterns needs the action dU = 0.0 in task.action_values")
 
     def to_dict(self) -> dict:
         """JSON-able dict (nested configs included)."""
@@ -112,6 +122,21 @@ def goal_states(transitions: Transitions, task: SpeedTask, rng: np.random.Genera
     states = transitions.states.copy()
     states[:, 2] = rng.uniform(-0.5, 0.5, len(states)) * task.config.band
     return states
+
+
+def hold_transitions(transitions: Transitions, task: SpeedTask, count: int,
+                     rng: np.random.Generator) -> Transitions:
+    """``count`` artificial hold patterns: (s in the band, dU = 0, cost 0, s' = s).
+
+    States are drawn from ``transitions`` with E replaced by a uniform value in +-band/2;
+    each is a self-loop under the action 0.0, so its NFQ target is gamma * min_b Q(s, b).
+    """
+    rows = rng.integers(len(transitions), size=count)
+    states = transitions.states[rows].copy()
+    states[:, 2] = rng.uniform(-0.5, 0.5, count) * task.config.band
+    hold = int(np.flatnonzero(task.action_values == 0.0)[0])
+    return Transitions(states, np.full(count, hold, dtype=np.int64), np.zeros(count),
+                       states.copy(), np.zeros(count, dtype=bool))
 
 
 def silent_copy(q: QFunction, target_scale: float = 1.0) -> QFunction:
@@ -196,6 +221,11 @@ def learn_growing_batch(
             if (episode + 1) % config.episodes_per_fit == 0 or episode + 1 == config.episodes:
                 pattern_set = Transitions.concatenate(patterns)
                 goals = goal_states(pattern_set, task, rng) if config.hint_to_goal > 0 else None
+                if config.hold_patterns > 0:
+                    count = max(1, round(config.hold_patterns * len(pattern_set)))
+                    pattern_set = Transitions.concatenate(
+                        [pattern_set, hold_transitions(Transitions.concatenate(recorded),
+                                                       task, count, rng)])
                 start = time.perf_counter()
                 start_q = trained if trained is not None else silent_copy(
                     q, nfq_config.target_scale)
