@@ -13,7 +13,7 @@ import numpy as np
 from nfqdrive.control.nfq_controller import NFQController, untrained_q
 from nfqdrive.control.task import STATE_NAMES, SpeedTask, SpeedTaskConfig
 from nfqdrive.data import TransitionLog
-from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
+from nfqdrive.nfq import NFQConfig, QFunction, Transitions
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
 
 
@@ -169,6 +169,8 @@ def learn_growing_batch(
     as a real one would. After every ``episodes_per_fit`` episodes NFQ runs on all data so far.
     Transitions go to ``log_path`` (a transition log) as they are collected.
     """
+    from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
+
     params = params if params is not None else MotorParams()
     task = SpeedTask(config.task)
     rng = np.random.default_rng(config.seed)

@@ -51,7 +51,7 @@ from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
 from nfqdrive.experiments.learning import LearningConfig, relabel, silent_copy
 from nfqdrive.experiments.reporting import fmt, json_default
-from nfqdrive.nfq import NFQConfig, QFunction, Transitions, fit
+from nfqdrive.nfq import NFQConfig, QFunction, Transitions
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed, wheel_speeds
 
 #: The kinds of random driving :func:`collect_random` implements (``mixed``: episodes
@@ -299,6 +299,8 @@ def collect_random(
 def train(data: Transitions, task: SpeedTask, config: RobotExperimentConfig,
           rng: np.random.Generator) -> QFunction:
     """NFQ on the pooled transitions of the three wheels (plus relabelled copies)."""
+    from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
+
     patterns = relabel(data, task, config.relabel_targets, rng)
     # Warm start from a random network with nominal input scaling: scaling fitted to the data
     # (the fit's default) was worse on the single motor (see the class docs of untrained_q).
