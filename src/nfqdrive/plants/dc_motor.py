@@ -496,15 +496,8 @@ class DCMotor:
             arr = self._queue.popleft()
         angle_before = self._angle.copy()
         p = self.params
-        _step_cycle(
-            np.ascontiguousarray(arr), self._speed, self._angle, self._battery_current,
-            self._inertia, self._coulomb, self._static, self._viscous, self._external_torque,
-            self._current, p.dead_zone, p.max_duty, p.supply_voltage, p.battery_resistance,
-            p.resistance, p.inductance / p.resistance,
-            0.0 if math.isinf(p.pwm_frequency) else 1.0 / p.pwm_frequency,
-            p.current_limit, p.back_emf_gain, p.torque_gain, p.stribeck_speed,
-            p.stiction_speed, p.cycle_time / p.substeps, p.substeps,
-        )
+        self._run_kernel(arr, self._speed, self._angle, self._battery_current, self._current,
+                         p.substeps)
         self.time += p.cycle_time
         if p.encoder_counts:
             counts = self._counts(self._angle)
@@ -534,18 +527,23 @@ class DCMotor:
     def _equilibrium_current(self, u: np.ndarray) -> np.ndarray:
         """Mean current one sub-step of ``u`` would draw at the current speed (A)."""
         current = np.zeros(self.n_motors)
-        _step_cycle(
-            np.ascontiguousarray(u), self._speed.copy(), self._angle.copy(),
-            self._battery_current.copy(), self._inertia, self._coulomb, self._static,
-            self._viscous, self._external_torque, current, self.params.dead_zone,
-            self.params.max_duty, self.params.supply_voltage, self.params.battery_resistance,
-            self.params.resistance, self.params.inductance / self.params.resistance,
-            0.0 if math.isinf(self.params.pwm_frequency) else 1.0 / self.params.pwm_frequency,
-            self.params.current_limit, self.params.back_emf_gain, self.params.torque_gain,
-            self.params.stribeck_speed, self.params.stiction_speed,
-            self.params.cycle_time / self.params.substeps, 1,
-        )
+        self._run_kernel(u, self._speed.copy(), self._angle.copy(),
+                         self._battery_current.copy(), current, 1)
         return current
+
+    def _run_kernel(self, u, speed, angle, battery_current, current, substeps: int) -> None:
+        """The compiled cycle on the given state arrays (updated in place), ``substeps`` of
+        the cycle's sub-steps long."""
+        p = self.params
+        _step_cycle(
+            np.ascontiguousarray(u), speed, angle, battery_current, self._inertia,
+            self._coulomb, self._static, self._viscous, self._external_torque, current,
+            p.dead_zone, p.max_duty, p.supply_voltage, p.battery_resistance, p.resistance,
+            p.inductance / p.resistance,
+            0.0 if math.isinf(p.pwm_frequency) else 1.0 / p.pwm_frequency,
+            p.current_limit, p.back_emf_gain, p.torque_gain, p.stribeck_speed,
+            p.stiction_speed, p.cycle_time / p.substeps, substeps,
+        )
 
 
 def steady_state_speeds(
