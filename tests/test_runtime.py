@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from board_process import start_board
 from nfqdrive.plants import Reading
 from nfqdrive.runtime import (
     LIMIT,
@@ -337,13 +338,6 @@ def test_every_command_has_help_with_units_and_defaults(cli, command, words):
         assert word.strip() in text, word
 
 
-def start_board(*args: str) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "nfqdrive.runtime.commands", "sim-board", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    path = proc.stdout.readline().strip()
-    assert path.startswith("/dev/"), proc.stderr.read()
-    return proc, path
 
 
 def last_command(trace: Path) -> str:

@@ -7,7 +7,6 @@ import io
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -15,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from board_process import start_board
 from nfqdrive.plants import Plant
 from nfqdrive.plants.dc_motor import DCMotor
 from nfqdrive.plants.serial_plant import (
@@ -302,13 +302,6 @@ def test_board_errors_and_status_bits(case):
 
 
 # ----------------------------------------------------------------------------- sim-board process
-def start_board(*args: str) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "nfqdrive.runtime.commands", "sim-board", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    path = proc.stdout.readline().strip()
-    assert path.startswith("/dev/"), proc.stderr.read()
-    return proc, path
 
 
 def test_sim_board_process_serves_and_exits_cleanly_on_sigterm():

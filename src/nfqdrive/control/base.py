@@ -39,3 +39,12 @@ def as_motor_vector(value: object, n_motors: int, name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
+
+
+def check_call(reading: Reading, target: object, n_motors: int) -> np.ndarray:
+    """Validate one controller call: the reading has the motors the controller was reset for,
+    and the targets (rad/s) broadcast to a finite (n_motors,) vector, which is returned."""
+    if reading.n_motors != n_motors:
+        raise ValueError(f"reading has {reading.n_motors} motors, controller was reset "
+                         f"for {n_motors}")
+    return as_motor_vector(target, n_motors, "target")

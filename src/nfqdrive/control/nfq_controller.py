@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nfqdrive.control.base import as_motor_vector
+from nfqdrive.control.base import as_motor_vector, check_call
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.nfq.qfunction import QFunction
 from nfqdrive.plants.protocol import Reading
@@ -79,10 +79,7 @@ class NFQController:
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input u per motor (normalised) from the reading and targets."""
         n = self.u.size
-        if reading.n_motors != n:
-            raise ValueError(f"reading has {reading.n_motors} motors, controller was reset "
-                             f"for {n}")
-        target = as_motor_vector(target, n, "target")
+        target = check_call(reading, target, n)
         states = self.task.state(reading, self.u, target)
         actions = self.q.greedy(states)
         if self.epsilon > 0.0:
@@ -149,7 +146,7 @@ class RandomIntegratingController:
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input: U plus a random dU."""
         n = self.u.size
-        target = as_motor_vector(target, n, "target")
+        target = check_call(reading, target, n)
         self.last_states = self.task.state(reading, self.u, target)
         if self._cycle % self.hold_cycles == 0:
             self.last_actions = self.rng.integers(self.task.n_actions, size=n)

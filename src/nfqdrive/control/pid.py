@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from nfqdrive.control.base import as_motor_vector
+from nfqdrive.control.base import as_motor_vector, check_call
 from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.plants.protocol import Reading
 
@@ -225,10 +225,7 @@ class PID:
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input u per motor (normalised) from the reading and targets."""
         n = self._u.size
-        if reading.n_motors != n:
-            raise ValueError(f"reading has {reading.n_motors} motors, controller was reset "
-                             f"for {n}")
-        target = as_motor_vector(target, n, "target")
+        target = check_call(reading, target, n)
         speed = reading.speed
         if self._first:
             self.integral = self._u - self._feedforward(speed)

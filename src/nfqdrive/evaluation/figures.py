@@ -18,6 +18,13 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _band(ax, t: np.ndarray, target: np.ndarray, band: float, label: str | None = None):
     ax.fill_between(t, target - band, target + band, color="0.85", step="post", label=label)
     ax.step(t, target, where="post", color="0.4", lw=0.8, ls="--")
@@ -39,10 +46,7 @@ def plot_early_learning(path: Path, trace: dict[str, np.ndarray], cycle_time: fl
     ax2.set_ylabel("u (normalised)")
     ax2.set_xlabel("time (s)")
     ax2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_tasks(path: Path, run: Rollout, band: float, title: str, max_tasks: int = 12) -> Path:
@@ -62,10 +66,7 @@ def plot_tasks(path: Path, run: Rollout, band: float, title: str, max_tasks: int
     ax2.step(t, run.u[:n].ravel(), where="post", color="black", lw=1)
     ax2.set_ylabel("u")
     ax2.set_xlabel("time (s); each task starts at the previous target")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_setpoints(path: Path, runs: dict[str, Rollout], band: float, title: str) -> Path:
@@ -86,10 +87,7 @@ def plot_setpoints(path: Path, runs: dict[str, Rollout], band: float, title: str
     ax2.set_ylabel("u (normalised); spikes: dU")
     ax2.set_xlabel("time (s)")
     ax2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_learning_curve(path: Path, transitions: np.ndarray, ratios: np.ndarray,
@@ -109,7 +107,4 @@ def plot_learning_curve(path: Path, transitions: np.ndarray, ratios: np.ndarray,
     ax.set_ylabel("optimality ratio (steps outside band / bound)")
     ax.set_title(title)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
