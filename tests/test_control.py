@@ -5,6 +5,7 @@ import pytest
 
 from nfqdrive.control import SpeedController, SpeedTask, SpeedTaskConfig
 from nfqdrive.control.nfq_controller import (
+    NOMINAL_INPUT_SCALE,
     NFQController,
     RandomIntegratingController,
     untrained_q,
@@ -116,3 +117,14 @@ def test_random_controller_only_takes_actions_of_the_set():
     steps = np.diff(np.vstack([np.zeros(2), *us]), axis=0)
     on_set = np.isclose(steps[..., None], task.action_values).any(axis=-1)
     assert on_set[np.abs(np.vstack(us)) < 1.0].all()
+
+
+def test_untrained_q_divides_each_input_by_its_magnitude():
+    task = SpeedTask()
+    magnitudes = np.array([5.0, 0.5, 10.0, 50.0, 0.15])
+    q = untrained_q(task, seed=0, input_magnitudes=magnitudes)
+    assert np.allclose(q.input_scale, 1.0 / magnitudes)
+    assert np.allclose(untrained_q(task, seed=0).input_scale, 1.0 / NOMINAL_INPUT_SCALE)
+    for bad in ([1.0, 2.0], [5.0, 0.5, 0.0, 50.0, 0.15], [5.0, 0.5, np.nan, 50.0, 0.15]):
+        with pytest.raises(ValueError, match="input_magnitudes"):
+            untrained_q(task, seed=0, input_magnitudes=np.array(bad))

@@ -77,6 +77,15 @@ def test_hold_patterns_are_zero_cost_self_loops_under_the_hold_action_inside_the
         LearningConfig(hold_patterns=-0.1)
 
 
+def test_error_magnitude_sets_the_network_scaling_of_e():
+    result = learn_growing_batch(LearningConfig(episodes=1, error_magnitude=10.0,
+                                                nfq=NFQConfig(epochs=2)))
+    assert result.controller.q.input_scale[2] == pytest.approx(0.1)
+    assert result.controller.q.input_scale[3] == pytest.approx(1 / 50.0)
+    with pytest.raises(ValueError, match="error_magnitude"):
+        LearningConfig(error_magnitude=0.0)
+
+
 def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path):
     result = CliRunner().invoke(app, [
         "motor", "--out", str(tmp_path), "--episodes", "4", "--epochs", "20",

@@ -156,11 +156,18 @@ class RandomIntegratingController:
 
 
 def untrained_q(task: SpeedTask, *, seed: int, hidden: tuple[int, ...] = (10, 10),
-                init_range: float = 0.5) -> QFunction:
+                init_range: float = 0.5,
+                input_magnitudes: np.ndarray | None = None) -> QFunction:
     """A randomly initialised sigmoid network over (I, U, E, w, dU): the paper's starting point.
 
-    Weights uniform in [-init_range, init_range]; inputs scaled by nominal magnitudes.
+    Weights uniform in [-init_range, init_range]; each input is divided by its nominal
+    magnitude (``input_magnitudes``, units of (I [A], U, E [rad/s], w [rad/s], dU); default
+    ``NOMINAL_INPUT_SCALE``).
     """
+    magnitudes = NOMINAL_INPUT_SCALE if input_magnitudes is None else np.asarray(
+        input_magnitudes, dtype=float)
+    if magnitudes.shape != (5,) or not (np.isfinite(magnitudes).all() and (magnitudes > 0).all()):
+        raise ValueError(f"input_magnitudes must be 5 positive finite numbers, got {magnitudes}")
     rng = np.random.default_rng(seed)
     sizes = [5, *hidden, 1]
     layers = [
@@ -169,4 +176,4 @@ def untrained_q(task: SpeedTask, *, seed: int, hidden: tuple[int, ...] = (10, 10
         for n_in, n_out in zip(sizes[:-1], sizes[1:], strict=True)
     ]
     return QFunction(layers, ["sigmoid"] * len(layers), task.action_values,
-                     input_scale=1.0 / NOMINAL_INPUT_SCALE)
+                     input_scale=1.0 / magnitudes)

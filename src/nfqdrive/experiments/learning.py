@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nfqdrive.control.nfq_controller import NFQController, untrained_q
+from nfqdrive.control.nfq_controller import NOMINAL_INPUT_SCALE, NFQController, untrained_q
 from nfqdrive.control.task import STATE_NAMES, SpeedTask, SpeedTaskConfig
 from nfqdrive.data import TransitionLog
 from nfqdrive.nfq import NFQConfig, QFunction, Transitions
@@ -47,6 +47,10 @@ class LearningConfig:
     +-band/2) and adds (s, dU = 0, cost 0, s' = s): a self-loop teaching that only holding U
     at the goal costs nothing. Unlike ``hint_to_goal`` (random actions with target 0, wrong
     here since a +-0.3 step leaves the band) it needs the action 0.0 in ``task``."""
+    error_magnitude: float = 50.0
+    """E (rad/s) that maps to one network input unit; the other inputs keep their nominal
+    magnitudes (I 5 A, U 0.5, w 50 rad/s, dU 0.15). A smaller value spreads the band
+    (|E| < 5 rad/s) over more of the first layer's sigmoid range."""
     task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
     """The control task (actions dU, band, cost c, episode length, target range)."""
     nfq: NFQConfig = field(default_factory=NFQConfig)
@@ -61,6 +65,8 @@ class LearningConfig:
             raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon}")
         if not 0.0 <= self.relabel_near_fraction <= 1.0:
             raise ValueError("relabel_near_fraction must be in [0, 1]")
+        if not self.error_magnitude > 0:
+            raise ValueError(f"error_magnitude must be > 0 rad/s, got {self.error_magnitude}")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
         if self.hold_patterns < 0:
@@ -176,8 +182,10 @@ def learn_growing_batch(
     rng = np.random.default_rng(config.seed)
     plant = DCMotor(params, load=config.load)
     reading = plant.reset(seed=int(rng.integers(2**31)))
+    magnitudes = NOMINAL_INPUT_SCALE.copy()
+    magnitudes[2] = config.error_magnitude
     q = untrained_q(task, seed=config.seed, hidden=config.nfq.hidden,
-                    init_range=config.nfq.init_range)
+                    init_range=config.nfq.init_range, input_magnitudes=magnitudes)
     controller = NFQController(q, task, epsilon=config.epsilon, rng=rng)
     controller.reset(np.zeros(1))
     nfq_config = dataclasses.replace(config.nfq, hint_to_goal=config.hint_to_goal)

@@ -58,6 +58,14 @@ class NFQConfig:
     delta_max: float = 50.0
     """Largest Rprop step size, weight units."""
 
+    weight_decay: float = 0.0
+    """Weight decay lambda of Rprop's error E = mean squared error / 2 + lambda / 2 * sum w^2
+    over all weights and biases (SNNS's Rprop writes it 10^-alpha); 0 = plain Rprop. Rprop
+    follows only gradient signs, so on a saturated unit, whose data gradient vanishes but
+    keeps its sign, plain Rprop grows the weights by up to ``delta_max`` per epoch, epoch
+    after epoch, call after call; the decay term wins there and pulls them back, while
+    weights the data constrain barely feel it. Must be >= 0."""
+
     discount: float = 0.95
     """Discount gamma in target = c + gamma * min_b Q(s', b), in [0, 1]. 0.95 is a horizon of
     about 20 decisions (0.66 s at the paper's 33 ms cycle, longer than a speed step takes) and
@@ -136,7 +144,7 @@ class NFQConfig:
                 f"reinit_each_iteration must be a bool, got {self.reinit_each_iteration!r}"
             )
         for name in ("delta0", "eta_plus", "eta_minus", "delta_min", "delta_max", "discount",
-                     "init_range", "target_scale", "hint_to_goal"):
+                     "init_range", "target_scale", "hint_to_goal", "weight_decay"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(
                 value
@@ -159,6 +167,8 @@ class NFQConfig:
             raise ValueError(f"init_range must be > 0, got {self.init_range}")
         if not self.target_scale > 0:
             raise ValueError(f"target_scale must be > 0, got {self.target_scale}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if self.hint_to_goal < 0:
             raise ValueError(f"hint_to_goal must be >= 0 (a fraction), got {self.hint_to_goal}")
         if self.target_clip is not None:
