@@ -2,11 +2,12 @@
 
 Run: ``.venv/bin/python -m benchmarks.learning_sweep '{"relabel_targets": 9}' '{}' 4``
 
-Arguments: a JSON dict of ``LearningConfig`` fields, a JSON dict of ``NFQConfig`` fields, and
-the number of seeds. For each seed it runs the growing-batch learning on the free wheel and
-prints the optimality ratio and settled fraction of the last three NFQ calls' controllers on
-the fixed evaluation set (20 tasks, ``make_task_set("air", 20, seed=100)``, noise seed 1), then
-the median of the final ratios.
+Arguments: a JSON dict of ``LearningConfig`` fields, a JSON dict of ``NFQConfig`` fields, the
+number of seeds, and optionally the seed of the evaluation set (default 100; ``nfqdrive
+motor`` evaluates the free wheel on seed 1000). For each seed it runs the growing-batch
+learning on the free wheel and prints the optimality ratio and settled fraction of the last
+three NFQ calls' controllers on the fixed evaluation set (20 tasks,
+``make_task_set("air", 20, seed=...)``, noise seed 1), then the median of the final ratios.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ def main(argv: list[str]) -> float:
     learning_kwargs = json.loads(argv[0]) if argv else {}
     nfq_kwargs = json.loads(argv[1]) if len(argv) > 1 else {}
     seeds = int(argv[2]) if len(argv) > 2 else 4
+    eval_seed = int(argv[3]) if len(argv) > 3 else 100
     load = learning_kwargs.get("load", "air")
-    tasks = make_task_set(load, 20, seed=100)
+    tasks = make_task_set(load, 20, seed=eval_seed)
     bound = None
     finals = []
     start = time.perf_counter()

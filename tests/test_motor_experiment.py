@@ -89,8 +89,12 @@ def test_error_magnitude_sets_the_network_scaling_of_e():
 def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path):
     result = CliRunner().invoke(app, [
         "motor", "--out", str(tmp_path), "--episodes", "4", "--epochs", "20",
-        "--relabel", "1", "--curve-seeds", "2", "--eval-tasks", "3"])
+        "--relabel", "1", "--curve-seeds", "2", "--eval-tasks", "3", "--hidden", "6,5",
+        "--relabel-near", "0.25"])
     assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["learning"]["nfq"]["hidden"] == [6, 5]
+    assert config["learning"]["relabel_near_fraction"] == 0.25
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["transitions"] == 400
     for key in ("interaction_seconds", "training_seconds"):
@@ -113,3 +117,10 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
 def test_motor_command_rejects_an_unknown_load(tmp_path):
     result = CliRunner().invoke(app, ["motor", "--out", str(tmp_path), "--load", "moon"])
     assert result.exit_code != 0
+
+
+@pytest.mark.parametrize("hidden", ["ten", "10,0", ""])
+def test_motor_command_rejects_bad_hidden_widths(tmp_path, hidden):
+    result = CliRunner().invoke(app, ["motor", "--out", str(tmp_path), "--hidden", hidden])
+    assert result.exit_code != 0
+    assert "--hidden" in result.output

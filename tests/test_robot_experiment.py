@@ -161,7 +161,8 @@ def test_level_driving_collection_has_valid_actions_only():
 
 @pytest.mark.parametrize("change", [
     {"episodes": 0}, {"iterations": 0}, {"collection": "gaussian"}, {"level_hold": (5, 2)},
-    {"relabel_targets": -1}, {"wheel_fraction": 1.5}, {"bound_load": "moon"},
+    {"relabel_targets": -1}, {"relabel_near_fraction": 1.5}, {"wheel_fraction": 1.5},
+    {"bound_load": "moon"},
     {"reference_loads": ("air", "ice")},
     {"hold_cycles": 0}, {"max_speed": 0.0}, {"episode_cycles": 2.5},
 ])

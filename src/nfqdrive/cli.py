@@ -66,6 +66,14 @@ def motor(
     relabel: Annotated[
         int, typer.Option(min=0, help="Relabelled copies of each transition (0: paper).")
     ] = 9,
+    relabel_near: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Share of relabelled targets drawn near "
+                            "the recorded speed (normal, std 3 bands) instead of uniform.")
+    ] = 0.5,
+    hidden: Annotated[
+        str, typer.Option(help="Hidden layer widths of the Q-network, comma-separated "
+                          "(the paper: 10,10).")
+    ] = "20,20",
     curve_seeds: Annotated[
         int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")
     ] = 5,
@@ -78,8 +86,11 @@ def motor(
     transition log OUT/transitions.parquet."""
     import dataclasses
 
-    from nfqdrive.experiments.learning import LearningConfig
-    from nfqdrive.experiments.motor import MotorExperimentConfig, run_motor_experiment
+    from nfqdrive.experiments.motor import (
+        MotorExperimentConfig,
+        default_learning,
+        run_motor_experiment,
+    )
     from nfqdrive.nfq import NFQConfig
     from nfqdrive.plants.dc_motor import resolve_load
 
@@ -87,8 +98,14 @@ def motor(
         resolve_load(load)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--load") from None
-    learning = LearningConfig(load=load, episodes=episodes, relabel_targets=relabel, seed=seed,
-                              nfq=dataclasses.replace(NFQConfig(), epochs=epochs, seed=seed))
+    try:
+        widths = tuple(int(w) for w in hidden.split(","))
+        nfq = NFQConfig(hidden=widths, epochs=epochs, seed=seed)
+    except ValueError as exc:
+        raise typer.BadParameter(f"{hidden!r}: {exc}", param_hint="--hidden") from None
+    learning = dataclasses.replace(default_learning(), load=load, episodes=episodes,
+                                   relabel_targets=relabel, relabel_near_fraction=relabel_near,
+                                   seed=seed, nfq=nfq)
     config = MotorExperimentConfig(learning=learning, curve_seeds=curve_seeds,
                                    eval_tasks=eval_tasks)
     metrics = run_motor_experiment(out, config, progress=typer.echo)

@@ -19,16 +19,25 @@ from nfqdrive.evaluation.rollout import rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet, make_task_set, sequence_task
 from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch
 from nfqdrive.experiments.reporting import fmt, json_default
+from nfqdrive.nfq import NFQConfig
 from nfqdrive.plants.dc_motor import LOADS, MotorParams
+
+
+def default_learning() -> LearningConfig:
+    """The learning run ``nfqdrive motor`` uses: the paper's section III settings plus 9
+    relabelled copies of each transition, half of their targets near the recorded speed, and
+    hidden layers of 20 units instead of the paper's 10 (each measured: README)."""
+    return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5,
+                          nfq=NFQConfig(hidden=(20, 20)))
 
 
 @dataclass(frozen=True)
 class MotorExperimentConfig:
     """What ``nfqdrive motor`` runs (defaults: the paper's section III plus evaluation)."""
 
-    learning: LearningConfig = field(default_factory=lambda: LearningConfig(relabel_targets=9))
-    """The growing-batch learning run (load, episodes, NFQ settings, seed); the paper's
-    settings plus 9 relabelled copies of each transition (measured: README)."""
+    learning: LearningConfig = field(default_factory=default_learning)
+    """The growing-batch learning run (load, episodes, NFQ settings, seed); default:
+    :func:`default_learning`."""
     eval_tasks: int = 20
     """Evaluation tasks per load condition (a chain of set-point changes)."""
     eval_seed: int = 1000

@@ -92,6 +92,9 @@ class RobotExperimentConfig:
     Measured on seeds 0, 3, 4, 6, 7: 4 copies gave optimality ratios 1.61-1.69 (median 1.66)
     where none gave 1.70-3.24 (median 2.07), for 3.3x the training time (~40 s against
     ~12 s here); 2 copies: no clear gain on seeds 3, 6, 7."""
+    relabel_near_fraction: float = 0.0
+    """Share of the relabelled targets drawn near the recorded wheel speed (normal, std three
+    bands) instead of uniform over the range (as ``LearningConfig.relabel_near_fraction``)."""
     silent_start: bool = False
     """Bootstrap the first NFQ targets from Q_0 ~ 0 (the random start network's output unit
     driven to ~0) instead of the random network's arbitrary ~0.5."""
@@ -148,6 +151,9 @@ class RobotExperimentConfig:
                              f"{self.level_hold}")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
+        if not 0.0 <= self.relabel_near_fraction <= 1.0:
+            raise ValueError("relabel_near_fraction must be in [0, 1], got "
+                             f"{self.relabel_near_fraction}")
         if not (self.max_speed > 0.0 and self.max_rotation > 0.0):
             raise ValueError("max_speed (m/s) and max_rotation (rad/s) must be > 0")
         if not 0.0 < self.wheel_fraction <= 1.0:
@@ -301,7 +307,7 @@ def train(data: Transitions, task: SpeedTask, config: RobotExperimentConfig,
     """NFQ on the pooled transitions of the three wheels (plus relabelled copies)."""
     from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
 
-    patterns = relabel(data, task, config.relabel_targets, rng)
+    patterns = relabel(data, task, config.relabel_targets, rng, config.relabel_near_fraction)
     # Warm start from a random network with nominal input scaling: scaling fitted to the data
     # (the fit's default) was worse on the single motor (see the class docs of untrained_q).
     q0 = untrained_q(task, seed=config.seed, hidden=config.nfq.hidden,
