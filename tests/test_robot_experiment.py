@@ -64,6 +64,13 @@ def test_command_writes_every_file_with_the_required_keys(tmp_path, monkeypatch)
         assert set(metrics[name]["body_speed_rmse"]) == {"vx", "vy", "omega"}
         assert 0.0 <= metrics[name]["settled_fraction"] <= 1.0
     assert set(metrics["collection_comparison"]) == {"levels", "delta_u", "mixed"}
+    # the model reference: an achievable count, never below the (approximate) bound's by much
+    reference = metrics["controllers"]["model_reference"]
+    assert reference["steps_outside_band"] >= 0.9 * metrics["bound"]["steps_outside_band"]
+    for name in ("nfq_robot", "nfq_free_motor", "pid_joint"):
+        assert metrics[name]["ratio_to_model_reference"] == pytest.approx(
+            metrics[name]["steps_outside_band"] / reference["steps_outside_band"])
+    assert "Model reference (achievable)" in (out / "report.md").read_text()
     assert json.loads((out / "config.json").read_text())["seed"] == 3
     assert len(read_log(out / "transitions.parquet")) == TINY.transitions
 

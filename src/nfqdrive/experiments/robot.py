@@ -46,6 +46,7 @@ from nfqdrive.control.nfq_controller import (
 from nfqdrive.control.task import STATE_NAMES, SpeedTask, SpeedTaskConfig
 from nfqdrive.data import TransitionLog
 from nfqdrive.evaluation.bound import bound_for_tasks
+from nfqdrive.evaluation.dp_policy import DPPolicyController
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
@@ -119,6 +120,11 @@ class RobotExperimentConfig:
     robot's reachable wheel speed (:func:`~nfqdrive.plants.omni_robot.reachable_speed`)."""
     bound_load: str = "floor"
     """Single-motor load whose DP bound approximates a robot wheel's (see the module doc)."""
+    model_reference: bool = True
+    """Also drive the commands with :class:`~nfqdrive.evaluation.dp_policy.DPPolicyController`
+    (the bound's DP policy of the ``bound_load`` single drive) on the noise-free robot: an
+    achievable count, so an upper limit of the robot's optimum (the bound is a lower
+    estimate); every controller's steps are reported against it too."""
     reference_loads: tuple[str, ...] = ("heavy",)
     """Further single-motor loads whose DP bounds are reported beside (the robot's wheel
     loads lie between floor and heavy: rotation about floor, translation heavier)."""
@@ -654,6 +660,12 @@ def run_robot_experiment(
     bounds = [chain_bound(c, task.config, config.bound_load, params) for c in chains]
     references = {load: [chain_bound(c, task.config, load, params) for c in chains]
                   for load in config.reference_loads}
+    reference = None
+    if config.model_reference:
+        say(f"model reference (the {config.bound_load} drive's DP policy on the ideal robot)")
+        reference = score([drive(DPPolicyController(task.action_values, band, config.bound_load,
+                                                    params.motor), c, params.ideal())
+                           for c in chains], bounds, band)
     bound_seconds = time.perf_counter() - start
 
     # --- section IV proper: collect, train, evaluate (timed) ---------------------------------
@@ -703,6 +715,13 @@ def run_robot_experiment(
         scores[name]["ratio_against_reference_loads"] = {
             load: optimality_ratio(scores[name]["steps_outside_band"], steps)
             for load, steps in scores["bound"]["reference_loads"].items()}
+    if reference is not None:
+        reference["robot"] = "ideal (noise-free) copy"
+        reference["model_load"] = config.bound_load
+        scores["model_reference"] = reference
+        for name in CONTROLLER_NAMES:
+            scores[name]["ratio_to_model_reference"] = (
+                scores[name]["steps_outside_band"] / max(reference["steps_outside_band"], 1))
 
     fig10 = {name: per_chain(r[0], bounds[0], band) for name, r in runs.items()}
     fig10["bound"] = {"steps_outside_band": int(bounds[0].sum())}
@@ -885,6 +904,17 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
                            for name in CONTROLLER_NAMES)
         lines += ["", f"Reference: the same bound under the `{load}` load: {steps} steps; "
                   f"ratios against it: {ratios}."]
+    if "model_reference" in c:
+        ref = c["model_reference"]
+        ratios = ", ".join(f"{name} {fmt(c[name]['ratio_to_model_reference'])}"
+                           for name in CONTROLLER_NAMES)
+        lines += [
+            "", f"Model reference (achievable): the `{config.bound_load}` drive's DP policy "
+            "(greedy on the bound's cost-to-go, `DPPolicyController`) driving the noise-free "
+            f"robot: {ref['steps_outside_band']} steps (ratio {fmt(ref['optimality_ratio'])} "
+            f"to the bound), settled {fmt(ref['settled_fraction'])}. A controller did that on "
+            "this robot, so the robot's optimum lies between the bound and this count; "
+            f"steps against it: {ratios}."]
     lines += [
         "",
         "The bound is not exact for the coupled robot: each wheel's command is scored as a "

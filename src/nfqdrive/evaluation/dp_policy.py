@@ -1,0 +1,96 @@
+"""The bound's dynamic programme as a controller: a perfect-model reference for other plants."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from nfqdrive.control.base import check_call
+from nfqdrive.evaluation.bound import _cost_to_go, lattice_shifts, motor_table
+from nfqdrive.evaluation.tasks import U_LATTICE_STEP
+from nfqdrive.plants.dc_motor import MotorParams
+from nfqdrive.plants.protocol import Reading
+
+
+class DPPolicyController:
+    """Greedy on the bound's cost-to-go: what a controller that knows a drive model would do.
+
+    For each motor and its current target, the dynamic programme of
+    :mod:`nfqdrive.evaluation.bound` on the noise-free single drive under ``load`` gives the
+    fewest cycles outside the band from every (speed, U) over ``horizon`` cycles. Each call
+    takes, per motor, the integrating action dU that minimises (next reading outside the band)
+    + (cost-to-go from the state the model predicts) -- equal counts to the action whose
+    predicted speed ends nearer the target, then to the smallest |dU| -- and returns
+    U = clip(U + dU). On the model drive itself it spends about as many cycles outside the band
+    as the bound (tests). On another plant -- the robot, whose wheels the single drive only
+    approximates -- it is a real controller with the same actuator, so what it achieves on that
+    plant's noise-free copy is an upper limit of that plant's optimum: beside a lower
+    estimate of the optimum it brackets how far a learned controller is from the best.
+
+    Args:
+        action_values: Integrating actions dU (multiples of the 0.01 lattice), normalised.
+        band: Tolerance of eq. (2), rad/s (> 0).
+        load: Load condition of the model drive (``"air"``, ``"floor"``, ``"heavy"``).
+        params: Motor parameters of the model drive (default: the project's motor).
+        horizon: Cycles the cost-to-go looks ahead (>= 2); 60 cycles (2 s) covers any
+            set-point change of the task sets.
+        u_limits: Limits of the integrated output U (normalised).
+    """
+
+    def __init__(self, action_values, band: float, load: str = "floor",
+                 params: MotorParams | None = None, *, horizon: int = 60,
+                 u_limits: tuple[float, float] = (-1.0, 1.0)) -> None:
+        if not band > 0.0:
+            raise ValueError(f"band must be > 0 rad/s, got {band}")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 2:
+            raise ValueError(f"horizon must be an int >= 2 cycles, got {horizon!r}")
+        self.action_values = np.asarray(action_values, dtype=float)
+        self.shifts = lattice_shifts(self.action_values).astype(np.int64)
+        self.order = np.argsort(np.abs(self.shifts), kind="stable")  # ties: smallest |dU|
+        self.band = float(band)
+        self.horizon = horizon
+        self.u_min, self.u_max = u_limits
+        p = params if params is not None else MotorParams()
+        self.table = motor_table(load, p.noise_free().replace(latency_cycles=0))
+        self.limit = float(np.abs(self.table.speed_grid).max())
+        self._plans: OrderedDict[float, np.ndarray] = OrderedDict()
+        self.u = np.zeros(0)
+
+    def reset(self, u0: np.ndarray) -> None:
+        """Start a run for ``len(u0)`` motors whose input is ``u0`` (snapped to the lattice)."""
+        u0 = np.asarray(u0, dtype=float)
+        self.u = np.clip(np.round(u0 / U_LATTICE_STEP) * U_LATTICE_STEP, self.u_min, self.u_max)
+
+    def _plan(self, target: float) -> np.ndarray:
+        """Cost-to-go (S, K) of holding ``target``; the last 64 targets are kept."""
+        key = round(float(target), 2)
+        plan = self._plans.get(key)
+        if plan is None:
+            targets = np.full((1, self.horizon), key)
+            plan = _cost_to_go(self.table, self.shifts, self.band, targets)[0].astype(np.int32)
+            self._plans[key] = plan
+            if len(self._plans) > 64:
+                self._plans.popitem(last=False)
+        return plan
+
+    def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
+        """Next input u per motor (normalised) from the reading (rad/s) and targets (rad/s)."""
+        target = check_call(reading, target, self.u.size)
+        table = self.table
+        k = table.u_grid.size
+        w = table.nearest_speed_index(reading.speed)
+        j = np.rint((self.u - table.u_grid[0]) / U_LATTICE_STEP).astype(np.int64)
+        for m in range(self.u.size):
+            plan = self._plan(target[m])
+            cols = np.clip(j[m] + self.shifts[self.order], 0, k - 1)
+            outside = np.abs(target[m] - table.reading[w[m], cols]) >= self.band
+            nxt = table.next_index[w[m], cols]
+            # Counts tie often (e.g. wherever the current limit makes a larger step no faster);
+            # among equal counts the action whose predicted speed ends nearer the target wins,
+            # the smallest |dU| after that.
+            closeness = np.abs(target[m] - table.speed_grid[nxt]) / (4.0 * self.limit)
+            value = outside + plan[nxt, cols] + closeness
+            best = cols[int(np.argmin(value))]
+            self.u[m] = np.clip(table.u_grid[best], self.u_min, self.u_max)
+        return self.u.copy()

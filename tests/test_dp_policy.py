@@ -1,0 +1,52 @@
+"""Tests for the bound's DP policy as a controller (nfqdrive.evaluation.dp_policy)."""
+
+import numpy as np
+import pytest
+
+from nfqdrive.control import SpeedController, SpeedTask
+from nfqdrive.evaluation.bound import bound_for_tasks
+from nfqdrive.evaluation.dp_policy import DPPolicyController
+from nfqdrive.evaluation.metrics import task_metrics
+from nfqdrive.evaluation.rollout import rollout
+from nfqdrive.evaluation.tasks import make_task_set
+from nfqdrive.plants.dc_motor import MotorParams
+from nfqdrive.plants.protocol import Reading
+
+ACTIONS = SpeedTask().action_values
+
+
+@pytest.mark.parametrize("load", ["floor", "heavy"])
+def test_on_its_own_model_drive_it_spends_about_the_bounds_cycles(load):
+    tasks = make_task_set(load, 8, seed=7)
+    bound = bound_for_tasks(tasks, ACTIONS, 5.0)
+    ideal = MotorParams().noise_free().replace(latency_cycles=0)
+    run = rollout(DPPolicyController(ACTIONS, 5.0, load), tasks, params=ideal)
+    steps = task_metrics(run, 5.0).steps_outside_band
+    # a controller cannot beat the bound (up to the DP grid's rounding, about a step per task)
+    assert steps.sum() >= bound.sum() - len(bound)
+    assert steps.sum() <= 1.05 * bound.sum() + 2
+
+
+def test_follows_the_protocol_with_actions_of_the_set_only():
+    controller = DPPolicyController(ACTIONS, 5.0, "floor")
+    assert isinstance(controller, SpeedController)
+    controller.reset(np.array([0.0, 0.203]))
+    assert np.allclose(controller.u, [0.0, 0.2])  # snapped to the 0.01 lattice
+    u_prev = controller.u.copy()
+    reading = Reading(current=np.zeros(2), speed=np.array([0.0, 40.0]))
+    u = controller(reading, np.array([60.0, 40.0]))
+    steps = np.round(u - u_prev, 6)
+    assert all(np.isclose(ACTIONS, d).any() for d in steps)
+    assert u[0] > 0.0  # far below its target: it pushes up
+    with pytest.raises(ValueError, match="motors"):
+        controller(Reading(current=np.zeros(3), speed=np.zeros(3)), np.zeros(3))
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"band": 0.0}, "band"), ({"horizon": 1}, "horizon"),
+    ({"action_values": [0.0, 0.015]}, "lattice"),
+])
+def test_bad_arguments_get_clear_errors(kwargs, match):
+    args = {"action_values": ACTIONS, "band": 5.0, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        DPPolicyController(args.pop("action_values"), args.pop("band"), **args)
