@@ -91,7 +91,6 @@ def motor(
         default_learning,
         run_motor_experiment,
     )
-    from nfqdrive.nfq import NFQConfig
     from nfqdrive.plants.dc_motor import resolve_load
 
     try:
@@ -100,7 +99,8 @@ def motor(
         raise typer.BadParameter(str(exc), param_hint="--load") from None
     try:
         widths = tuple(int(w) for w in hidden.split(","))
-        nfq = NFQConfig(hidden=widths, epochs=epochs, seed=seed)
+        nfq = dataclasses.replace(default_learning().nfq, hidden=widths, epochs=epochs,
+                                  seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(f"{hidden!r}: {exc}", param_hint="--hidden") from None
     learning = dataclasses.replace(default_learning(), load=load, episodes=episodes,

@@ -25,10 +25,11 @@ from nfqdrive.plants.dc_motor import LOADS, MotorParams
 
 def default_learning() -> LearningConfig:
     """The learning run ``nfqdrive motor`` uses: the paper's section III settings plus 9
-    relabelled copies of each transition, half of their targets near the recorded speed, and
-    hidden layers of 20 units instead of the paper's 10 (each measured: README)."""
+    relabelled copies of each transition, half of their targets near the recorded speed,
+    hidden layers of 20 units instead of the paper's 10, and discount 0.9 (a horizon of ~10
+    decisions, still longer than any set-point change takes); each measured: README."""
     return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5,
-                          nfq=NFQConfig(hidden=(20, 20)))
+                          nfq=NFQConfig(hidden=(20, 20), discount=0.9))
 
 
 @dataclass(frozen=True)
