@@ -1,17 +1,26 @@
-"""Section III learning settings compared over seeds (the README's "measured remedies").
+"""Section III learning settings compared over seeds (the README's "measured settings").
 
-Run: ``.venv/bin/python -m benchmarks.learning_sweep '{"relabel_targets": 9}' '{}' 4``
+Run: ``.venv/bin/python -m benchmarks.learning_sweep '{"relabel_targets": 9}' '{}' 5``
 
-Arguments: a JSON dict of ``LearningConfig`` fields, a JSON dict of ``NFQConfig`` fields, the
-number of seeds, and optionally the seed of the evaluation set (default 100; ``nfqdrive
-motor`` evaluates the free wheel on seed 1000). For each seed it runs the growing-batch
-learning on the free wheel and prints the optimality ratio and settled fraction of the last
-three NFQ calls' controllers on the fixed evaluation set (20 tasks,
-``make_task_set("air", 20, seed=...)``, noise seed 1), then the median of the final ratios.
+Arguments: a JSON dict of ``LearningConfig`` fields (a ``"task"`` entry holds
+``SpeedTaskConfig`` fields to change), a JSON dict of ``NFQConfig`` fields, and the number of
+seeds. Learning and evaluation follow ``nfqdrive motor`` exactly (its learning curve): the
+training targets span the load's reachable speed (``task.target_fraction`` of it), and each
+seed's controllers are scored on the experiment's evaluation set of the trained load
+(``make_task_set(load, 20, seed=1000)`` for ``air``, sensor-noise seed 1000). Printed per
+seed: the optimality ratio and settled fraction of the last three NFQ calls' controllers; then
+the median of the final ratios. With the same settings as ``nfqdrive motor`` the final ratios
+are its learning curve's.
+
+``--old-protocol [EVAL_SEED]`` as fourth (and fifth) argument reproduces the protocol the
+README's settings tables were first measured with: training targets within +-0.9 x 110 rad/s
+whatever the load, evaluation set ``make_task_set(load, 20, seed=EVAL_SEED)`` (default 100),
+sensor-noise seed 1.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -19,32 +28,44 @@ import time
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
+from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.evaluation.bound import bound_for_tasks
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
 from nfqdrive.evaluation.rollout import rollout
-from nfqdrive.evaluation.tasks import make_task_set
+from nfqdrive.evaluation.tasks import SteadyStateMap, make_task_set
 from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch
+from nfqdrive.experiments.motor import MotorExperimentConfig, evaluation_tasks
 from nfqdrive.nfq import NFQConfig
+from nfqdrive.plants.dc_motor import MotorParams
 
 
 def main(argv: list[str]) -> float:
     learning_kwargs = json.loads(argv[0]) if argv else {}
     nfq_kwargs = json.loads(argv[1]) if len(argv) > 1 else {}
-    seeds = int(argv[2]) if len(argv) > 2 else 4
-    eval_seed = int(argv[3]) if len(argv) > 3 else 100
+    seeds = int(argv[2]) if len(argv) > 2 else 5
+    old_protocol = len(argv) > 3 and argv[3] == "--old-protocol"
+    task = dataclasses.replace(SpeedTaskConfig(), **learning_kwargs.pop("task", {}))
+    params = MotorParams()
     load = learning_kwargs.get("load", "air")
-    tasks = make_task_set(load, 20, seed=eval_seed)
-    bound = None
+    experiment = MotorExperimentConfig()
+    if old_protocol:
+        eval_seed = int(argv[4]) if len(argv) > 4 else 100
+        tasks, noise_seed = make_task_set(load, 20, seed=eval_seed), 1
+    else:
+        task = dataclasses.replace(task,
+                                   reachable_speed=SteadyStateMap(load, params).reachable_speed)
+        tasks, noise_seed = evaluation_tasks(load, experiment, params), experiment.eval_seed
+    bound = bound_for_tasks(tasks, task.action_values, task.band, params)
     finals = []
     start = time.perf_counter()
     for seed in range(seeds):
-        result = learn_growing_batch(LearningConfig(nfq=NFQConfig(**nfq_kwargs), seed=seed,
-                                                    **learning_kwargs))
-        if bound is None:
-            bound = bound_for_tasks(tasks, result.controller.task.action_values, 5.0)
+        config = LearningConfig(nfq=NFQConfig(**nfq_kwargs), seed=seed, task=task,
+                                **learning_kwargs)
+        result = learn_growing_batch(config, params)
         row = []
         for _, q in result.snapshots[-3:]:
-            metrics = task_metrics(rollout(NFQController(q), tasks, seed=1), 5.0)
+            metrics = task_metrics(rollout(NFQController(q, task), tasks, seed=noise_seed),
+                                   task.band)
             row.append((round(optimality_ratio(metrics.steps_outside_band, bound), 2),
                         float(metrics.settled.mean())))
         finals.append(row[-1][0])
