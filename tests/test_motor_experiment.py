@@ -96,7 +96,7 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["learning"]["nfq"]["hidden"] == [6, 5]
     assert config["learning"]["relabel_near_fraction"] == 0.25
-    assert config["learning"]["nfq"]["discount"] == default_learning().nfq.discount
+    assert config["learning"]["task"]["target_fraction"] == default_learning().task.target_fraction
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["transitions"] == 400
     for key in ("interaction_seconds", "training_seconds"):

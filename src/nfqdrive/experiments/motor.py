@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
+from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.evaluation import figures
 from nfqdrive.evaluation.bound import bang_bang_steps, bound_for_tasks
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
@@ -26,10 +27,12 @@ from nfqdrive.plants.dc_motor import LOADS, MotorParams
 def default_learning() -> LearningConfig:
     """The learning run ``nfqdrive motor`` uses: the paper's section III settings plus 9
     relabelled copies of each transition, half of their targets near the recorded speed,
-    hidden layers of 20 units instead of the paper's 10, and discount 0.9 (a horizon of ~10
-    decisions, still longer than any set-point change takes); each measured: README."""
+    hidden layers of 20 units instead of the paper's 10, and training targets within +-82 % of
+    the load's reachable speed (+-99 rad/s on the free wheel; evaluation still spans +-90 %);
+    each measured: README."""
     return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5,
-                          nfq=NFQConfig(hidden=(20, 20), discount=0.9))
+                          nfq=NFQConfig(hidden=(20, 20)),
+                          task=SpeedTaskConfig(target_fraction=0.82))
 
 
 @dataclass(frozen=True)
