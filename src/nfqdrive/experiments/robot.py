@@ -913,8 +913,9 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
             "(greedy on the bound's cost-to-go, `DPPolicyController`) driving the noise-free "
             f"robot: {ref['steps_outside_band']} steps (ratio {fmt(ref['optimality_ratio'])} "
             f"to the bound), settled {fmt(ref['settled_fraction'])}. A controller did that on "
-            "this robot, so the robot's optimum lies between the bound and this count; "
-            f"steps against it: {ratios}."]
+            "this robot, so the robot's optimum is at most this count (the bound is only an "
+            "approximate lower estimate: a rotation loads each wheel less than the floor "
+            f"load does); steps against it: {ratios}."]
     lines += [
         "",
         "The bound is not exact for the coupled robot: each wheel's command is scored as a "
