@@ -169,6 +169,16 @@ def _cost_to_go(table: TransitionTable, shifts: np.ndarray, band: float, targets
     return cost_to_go.reshape(n, s, k)
 
 
+def hold_cost_to_go(table: TransitionTable, action_values: np.ndarray, band: float,
+                    target: float, horizon: int) -> np.ndarray:
+    """Fewest readings outside the band over the next ``horizon - 1`` decisions from every
+    state (speed index, index of the previous U on the lattice) when ``target`` (rad/s) holds:
+    the bound's cost-to-go for one constant target, (S, K) ints."""
+    shifts = lattice_shifts(action_values).astype(np.int64)
+    targets = np.full((1, horizon), float(target))
+    return _cost_to_go(table, shifts, band, targets)[0].astype(np.int32)
+
+
 def _initial_indices(table: TransitionTable, initial_speed, initial_u):
     k = table.u_grid.size
     w0 = table.nearest_speed_index(initial_speed)

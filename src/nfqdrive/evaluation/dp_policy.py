@@ -7,7 +7,7 @@ from collections import OrderedDict
 import numpy as np
 
 from nfqdrive.control.base import check_call
-from nfqdrive.evaluation.bound import _cost_to_go, lattice_shifts, motor_table
+from nfqdrive.evaluation.bound import hold_cost_to_go, lattice_shifts, motor_table
 from nfqdrive.evaluation.tasks import U_LATTICE_STEP
 from nfqdrive.plants.dc_motor import MotorParams
 from nfqdrive.plants.protocol import Reading
@@ -67,8 +67,8 @@ class DPPolicyController:
         key = round(float(target), 2)
         plan = self._plans.get(key)
         if plan is None:
-            targets = np.full((1, self.horizon), key)
-            plan = _cost_to_go(self.table, self.shifts, self.band, targets)[0].astype(np.int32)
+            plan = hold_cost_to_go(self.table, self.action_values, self.band, key,
+                                   self.horizon)
             self._plans[key] = plan
             if len(self._plans) > 64:
                 self._plans.popitem(last=False)
