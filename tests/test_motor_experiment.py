@@ -126,3 +126,17 @@ def test_motor_command_rejects_bad_hidden_widths(tmp_path, hidden):
     result = CliRunner().invoke(app, ["motor", "--out", str(tmp_path), "--hidden", hidden])
     assert result.exit_code != 0
     assert "--hidden" in result.output
+
+
+def test_low_target_share_draws_episode_targets_near_zero():
+    config = LearningConfig(episodes=3, low_target_share=1.0, nfq=NFQConfig(epochs=2))
+    result = learn_growing_batch(config)
+    states = result.transitions.states
+    targets = states[:, 2] + states[:, 3]  # E + w
+    limit = config.task.target_fraction * config.task.reachable_speed
+    assert np.abs(targets).max() <= 0.2 * limit + 1e-9
+    uniform = learn_growing_batch(LearningConfig(episodes=3, nfq=NFQConfig(epochs=2)))
+    assert np.abs(uniform.transitions.states[:, 2] + uniform.transitions.states[:, 3]).max() \
+        > 0.2 * limit
+    with pytest.raises(ValueError, match="low_target_share"):
+        LearningConfig(low_target_share=1.5)

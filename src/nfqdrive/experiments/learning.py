@@ -39,6 +39,10 @@ class LearningConfig:
     relabel_near_fraction: float = 0.0
     """Share of relabelled targets drawn near the recorded speed (normal, std 3 bands) rather
     than uniform over the range: precision matters where the speed is close to its target."""
+    low_target_share: float = 0.0
+    """Share of episodes whose random target is drawn within +-20 % of the target range
+    instead of the whole range (more data where the free wheel's diodes cannot brake);
+    0 = every episode uniform over the range (the paper)."""
     hint_to_goal: float = 0.0
     """Fraction of hint-to-goal patterns (states inside the band, target 0); 0 = off."""
     hold_patterns: float = 0.0
@@ -67,6 +71,8 @@ class LearningConfig:
             raise ValueError("relabel_near_fraction must be in [0, 1]")
         if not self.error_magnitude > 0:
             raise ValueError(f"error_magnitude must be > 0 rad/s, got {self.error_magnitude}")
+        if not 0.0 <= self.low_target_share <= 1.0:
+            raise ValueError(f"low_target_share must be in [0, 1], got {self.low_target_share}")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
         if self.hold_patterns < 0:
@@ -206,6 +212,8 @@ def learn_growing_batch(
     try:
         for episode in range(config.episodes):
             target = task.sample_targets(rng, 1)
+            if config.low_target_share > 0 and rng.random() < config.low_target_share:
+                target *= 0.2  # uniform within +-20 % of the range: the low-speed region
             states = np.empty((cycles, 4))
             next_states = np.empty((cycles, 4))
             actions = np.empty(cycles, dtype=np.int64)

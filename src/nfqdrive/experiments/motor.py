@@ -27,10 +27,11 @@ from nfqdrive.plants.dc_motor import LOADS, MotorParams
 def default_learning() -> LearningConfig:
     """The learning run ``nfqdrive motor`` uses: the paper's section III settings plus 9
     relabelled copies of each transition, half of their targets near the recorded speed,
-    hidden layers of 20 units instead of the paper's 10, and training targets within +-82 % of
-    the load's reachable speed (+-99 rad/s on the free wheel; evaluation still spans +-90 %);
-    each measured: README."""
-    return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5,
+    hidden layers of 20 units instead of the paper's 10, training targets within +-82 % of
+    the load's reachable speed (+-99 rad/s on the free wheel; evaluation still spans +-90 %),
+    and a fifth of the episodes with a low target (within +-20 % of that range); each
+    measured: README."""
+    return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5, low_target_share=0.2,
                           nfq=NFQConfig(hidden=(20, 20)),
                           task=SpeedTaskConfig(target_fraction=0.82))
 
