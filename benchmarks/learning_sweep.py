@@ -30,11 +30,13 @@ import numpy as np
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.evaluation.bound import bound_for_tasks
-from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
-from nfqdrive.evaluation.rollout import rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, make_task_set
 from nfqdrive.experiments.learning import LearningConfig, learn_growing_batch
-from nfqdrive.experiments.motor import MotorExperimentConfig, evaluation_tasks
+from nfqdrive.experiments.motor import (
+    MotorExperimentConfig,
+    evaluate_controller,
+    evaluation_tasks,
+)
 from nfqdrive.nfq import NFQConfig
 from nfqdrive.plants.dc_motor import MotorParams
 
@@ -64,10 +66,9 @@ def main(argv: list[str]) -> float:
         result = learn_growing_batch(config, params)
         row = []
         for _, q in result.snapshots[-3:]:
-            metrics = task_metrics(rollout(NFQController(q, task), tasks, seed=noise_seed),
-                                   task.band)
-            row.append((round(optimality_ratio(metrics.steps_outside_band, bound), 2),
-                        float(metrics.settled.mean())))
+            summary, _ = evaluate_controller(NFQController(q, task), tasks, bound, task.band,
+                                             noise_seed)
+            row.append((round(summary["optimality_ratio"], 2), summary["settled_fraction"]))
         finals.append(row[-1][0])
         print(f"seed {seed}: (ratio, settled) of the last three NFQ calls {row}", flush=True)
     median = float(np.median(finals))

@@ -164,18 +164,28 @@ def test_float32_training_follows_the_float64_reference():
     np.testing.assert_allclose(flatten(trained), ref[-1], atol=1e-5)
 
 
-def test_irprop_minus_matches_torch_optim_rprop_and_reports_mse():
-    sizes = [5, 10, 10, 1]
-    x, t, layers = problem(sizes, seed=4, n=300)
-    cfg = NFQConfig(dtype="float64")
-    net = torch.nn.Sequential(
-        torch.nn.Linear(5, 10), torch.nn.Sigmoid(), torch.nn.Linear(10, 10),
-        torch.nn.Sigmoid(), torch.nn.Linear(10, 1), torch.nn.Sigmoid(),
-    ).double()
+def torch_copy(layers, hidden_unit=torch.nn.Sigmoid):
+    """A float64 torch 5-10-10-1 network (sigmoid output) holding ``layers``'s weights."""
+    net = torch.nn.Sequential(torch.nn.Linear(5, 10), hidden_unit(), torch.nn.Linear(10, 10),
+                              hidden_unit(), torch.nn.Linear(10, 1), torch.nn.Sigmoid()).double()
     with torch.no_grad():
         for lin, (w, b) in zip(net[::2], layers, strict=True):
             lin.weight.copy_(torch.from_numpy(w))
             lin.bias.copy_(torch.from_numpy(b))
+    return net
+
+
+def assert_same_weights(trained, net):
+    for lin, (w, b) in zip(net[::2], trained, strict=True):
+        np.testing.assert_allclose(w, lin.weight.detach().numpy(), atol=1e-9)
+        np.testing.assert_allclose(b, lin.bias.detach().numpy(), atol=1e-9)
+
+
+def test_irprop_minus_matches_torch_optim_rprop_and_reports_mse():
+    sizes = [5, 10, 10, 1]
+    x, t, layers = problem(sizes, seed=4, n=300)
+    cfg = NFQConfig(dtype="float64")
+    net = torch_copy(layers)
     opt = torch.optim.Rprop(net.parameters(), lr=0.1, etas=(0.5, 1.2), step_sizes=(1e-6, 50))
     xt, tt = torch.from_numpy(x), torch.from_numpy(t)[:, None]
     for _ in range(20):
@@ -184,9 +194,7 @@ def test_irprop_minus_matches_torch_optim_rprop_and_reports_mse():
         loss.backward()
         opt.step()
     trained, mse = RpropTrainer(x, sizes, ["sigmoid"] * 3, cfg).train(layers, t, 20)
-    for lin, (w, b) in zip(net[::2], trained, strict=True):
-        np.testing.assert_allclose(w, lin.weight.detach().numpy(), atol=1e-9)
-        np.testing.assert_allclose(b, lin.bias.detach().numpy(), atol=1e-9)
+    assert_same_weights(trained, net)
     with torch.no_grad():
         assert mse == pytest.approx(torch.nn.functional.mse_loss(net(xt), tt).item(), rel=1e-9)
 
@@ -212,12 +220,7 @@ def test_weight_decay_matches_torch_rprop_on_the_decayed_error(activation):
     decay = 1e-3
     cfg = NFQConfig(dtype="float64", activation=activation, weight_decay=decay)
     unit = torch.nn.Sigmoid if activation == "sigmoid" else torch.nn.Tanh
-    net = torch.nn.Sequential(torch.nn.Linear(5, 10), unit(), torch.nn.Linear(10, 10), unit(),
-                              torch.nn.Linear(10, 1), torch.nn.Sigmoid()).double()
-    with torch.no_grad():
-        for lin, (w, b) in zip(net[::2], layers, strict=True):
-            lin.weight.copy_(torch.from_numpy(w))
-            lin.bias.copy_(torch.from_numpy(b))
+    net = torch_copy(layers, unit)
     opt = torch.optim.Rprop(net.parameters(), lr=0.1, etas=(0.5, 1.2), step_sizes=(1e-6, 50))
     xt, tt = torch.from_numpy(x), torch.from_numpy(t)[:, None]
     for _ in range(30):
@@ -230,9 +233,7 @@ def test_weight_decay_matches_torch_rprop_on_the_decayed_error(activation):
     trained, _ = RpropTrainer(x, sizes, acts, cfg).train(layers, t, 30)
     plain, _ = RpropTrainer(x, sizes, acts, NFQConfig(dtype="float64", activation=activation)
                             ).train(layers, t, 30)
-    for lin, (w, b) in zip(net[::2], trained, strict=True):
-        np.testing.assert_allclose(w, lin.weight.detach().numpy(), atol=1e-9)
-        np.testing.assert_allclose(b, lin.bias.detach().numpy(), atol=1e-9)
+    assert_same_weights(trained, net)
     # the decay changed the path (else the comparison above would not test it)
     assert max(np.abs(a[0] - b[0]).max() for a, b in zip(trained, plain, strict=True)) > 1e-3
 

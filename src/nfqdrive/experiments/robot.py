@@ -720,8 +720,8 @@ def run_robot_experiment(
         reference["model_load"] = config.bound_load
         scores["model_reference"] = reference
         for name in CONTROLLER_NAMES:
-            scores[name]["ratio_to_model_reference"] = (
-                scores[name]["steps_outside_band"] / max(reference["steps_outside_band"], 1))
+            scores[name]["ratio_to_model_reference"] = optimality_ratio(
+                scores[name]["steps_outside_band"], reference["steps_outside_band"])
 
     fig10 = {name: per_chain(r[0], bounds[0], band) for name, r in runs.items()}
     fig10["bound"] = {"steps_outside_band": int(bounds[0].sum())}

@@ -442,7 +442,6 @@ class RpropTrainer:
         trained = [(w[:, :-1].astype(np.float64), w[:, -1].astype(np.float64)) for w in self.w]
         return trained, error
 
-
     def _gradient_factor(self) -> np.ndarray:
         """Per weight, the positive factor between ``_backward``'s gradient and the exact
         gradient of sum(err^2) / 2: each hidden layer's tanh form drops its derivative's
