@@ -24,6 +24,8 @@ from nfqdrive.plants.protocol import Reading
         ({"action_values": (0.1, 0.1)}, "distinct"),
         ({"reachable_speed": 3.0}, "reachable_speed"),
         ({"cost_on": "later"}, "cost_on"),
+        ({"inband_cost": 1.0}, "inband_cost"),
+        ({"inband_cost": -0.1}, "inband_cost"),
     ],
 )
 def test_bad_task_configuration_gets_a_clear_error(kwargs, match):
@@ -40,6 +42,13 @@ def test_cost_is_eq_2_and_charged_on_the_configured_state():
     assert task.transition_cost(inside, outside).tolist() == [0.01]
     current = SpeedTask(SpeedTaskConfig(cost_on="current"))
     assert current.transition_cost(inside, outside).tolist() == [0.0]
+
+
+def test_inband_shaping_grows_quadratically_to_the_edge_and_leaves_outside_cost_alone():
+    task = SpeedTask(SpeedTaskConfig(inband_cost=0.4))
+    states = np.zeros((4, 4))
+    states[:, 2] = [0.0, 2.5, -4.0, 6.0]
+    assert np.allclose(task.cost(states), [0.0, 0.01 * 0.4 * 0.25, 0.01 * 0.4 * 0.64, 0.01])
 
 
 def test_integration_clips_and_rejects_bad_indices():

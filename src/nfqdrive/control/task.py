@@ -42,6 +42,11 @@ class SpeedTaskConfig:
     state the action leads to) or ``"current"`` (c(s), as eq. (2) is written). Both sum to
     the same steps outside the band along a trajectory (shifted by one decision); charging
     s' credits the action with the cost it causes and learned faster here (README)."""
+    inband_cost: float = 0.0
+    """Shaping inside the band, a fraction in [0, 1): a cycle with |E| < band costs
+    ``step_cost * inband_cost * (E / band)**2`` instead of nothing (0 = eq. (2) exactly). It
+    makes the band's centre cheaper than its edge, where sensor noise and drift push the speed
+    out; the evaluation still counts steps outside the band."""
     state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
     """Names of the state columns (I in A, U normalised, E and w in rad/s)."""
 
@@ -66,6 +71,8 @@ class SpeedTaskConfig:
             raise ValueError(f"target_fraction must be in (0, 1], got {self.target_fraction}")
         if self.cost_on not in ("next", "current"):
             raise ValueError(f"cost_on must be 'next' or 'current', got {self.cost_on!r}")
+        if not (math.isfinite(self.inband_cost) and 0.0 <= self.inband_cost < 1.0):
+            raise ValueError(f"inband_cost must be in [0, 1), got {self.inband_cost}")
         if not self.reachable_speed > self.band:
             raise ValueError(
                 f"reachable_speed must exceed the band, got {self.reachable_speed} rad/s"
@@ -118,8 +125,11 @@ class SpeedTask:
         return np.abs(error) >= self.config.band
 
     def cost(self, states: np.ndarray) -> np.ndarray:
-        """Eq. (2): c(s) = 0 if |E| < band else c, for states of shape (N, 4)."""
-        return np.where(self.outside_band(states[:, 2]), self.config.step_cost, 0.0)
+        """Eq. (2): c(s) = 0 if |E| < band else c, for states of shape (N, 4); inside the band
+        ``c * inband_cost * (E / band)**2`` when ``inband_cost`` > 0."""
+        error = states[:, 2]
+        inside = self.config.step_cost * self.config.inband_cost * (error / self.config.band) ** 2
+        return np.where(self.outside_band(error), self.config.step_cost, inside)
 
     def transition_cost(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         """Cost of transitions (s, a, s') per ``cost_on``: eq. (2) of s' or of s."""
