@@ -3,14 +3,14 @@
 Run: ``.venv/bin/python -m benchmarks.learning_sweep '{"relabel_targets": 9}' '{}' 5``
 
 Arguments: a JSON dict of ``LearningConfig`` fields (a ``"task"`` entry holds
-``SpeedTaskConfig`` fields to change), a JSON dict of ``NFQConfig`` fields, and the number of
-seeds. Learning and evaluation follow ``nfqdrive motor`` exactly (its learning curve): the
-training targets span the load's reachable speed (``task.target_fraction`` of it), and each
-seed's controllers are scored on the experiment's evaluation set of the trained load
-(``make_task_set(load, 20, seed=1000)`` for ``air``, sensor-noise seed 1000). Printed per
-seed: the optimality ratio and settled fraction of the last three NFQ calls' controllers; then
-the median of the final ratios. With the same settings as ``nfqdrive motor`` the final ratios
-are its learning curve's.
+``SpeedTaskConfig`` fields to change), a JSON dict of ``NFQConfig`` fields, and the seeds
+(``5``: seeds 0-4; ``5:10``: seeds 5-9). Learning and evaluation follow ``nfqdrive motor``
+exactly (its learning curve): the training targets span the load's reachable speed
+(``task.target_fraction`` of it), and each seed's controllers are scored on the experiment's
+evaluation set of the trained load (``make_task_set(load, 20, seed=1000)`` for ``air``,
+sensor-noise seed 1000). Printed per seed: the optimality ratio and settled fraction of the
+last three NFQ calls' controllers; then the median of the final ratios. With the same
+settings as ``nfqdrive motor`` the final ratios are its learning curve's.
 
 ``--old-protocol [EVAL_SEED]`` as fourth (and fifth) argument reproduces the protocol the
 README's settings tables were first measured with: training targets within +-0.9 x 110 rad/s
@@ -44,7 +44,7 @@ from nfqdrive.plants.dc_motor import MotorParams
 def main(argv: list[str]) -> float:
     learning_kwargs = json.loads(argv[0]) if argv else {}
     nfq_kwargs = json.loads(argv[1]) if len(argv) > 1 else {}
-    seeds = int(argv[2]) if len(argv) > 2 else 5
+    seeds = _seeds(argv[2]) if len(argv) > 2 else range(5)
     old_protocol = len(argv) > 3 and argv[3] == "--old-protocol"
     task = dataclasses.replace(SpeedTaskConfig(), **learning_kwargs.pop("task", {}))
     params = MotorParams()
@@ -60,7 +60,7 @@ def main(argv: list[str]) -> float:
     bound = bound_for_tasks(tasks, task.action_values, task.band, params)
     finals = []
     start = time.perf_counter()
-    for seed in range(seeds):
+    for seed in seeds:
         config = LearningConfig(nfq=NFQConfig(**nfq_kwargs), seed=seed, task=task,
                                 **learning_kwargs)
         result = learn_growing_batch(config, params)
@@ -72,9 +72,15 @@ def main(argv: list[str]) -> float:
         finals.append(row[-1][0])
         print(f"seed {seed}: (ratio, settled) of the last three NFQ calls {row}", flush=True)
     median = float(np.median(finals))
-    print(f"median final optimality ratio {median:.2f} over {seeds} seeds {finals} "
+    print(f"median final optimality ratio {median:.2f} over {len(seeds)} seeds {finals} "
           f"({time.perf_counter() - start:.0f} s)")
     return median
+
+
+def _seeds(arg: str) -> range:
+    """``"5"``: seeds 0-4; ``"5:10"``: seeds 5-9."""
+    first, _, last = arg.partition(":")
+    return range(int(first), int(last)) if last else range(int(first))
 
 
 if __name__ == "__main__":

@@ -50,3 +50,17 @@ def test_bad_arguments_get_clear_errors(kwargs, match):
     args = {"action_values": ACTIONS, "band": 5.0, **kwargs}
     with pytest.raises(ValueError, match=match):
         DPPolicyController(args.pop("action_values"), args.pop("band"), **args)
+
+
+def test_ranked_inputs_lead_with_the_call_and_leave_the_controller_alone():
+    controller = DPPolicyController(ACTIONS, 5.0, "floor")
+    controller.reset(np.array([0.1, -0.4, 0.1]))
+    reading = Reading(current=np.zeros(3), speed=np.array([10.0, -50.0, 10.0]))
+    target = np.array([60.0, -50.0, 60.0])
+    ranked = controller.ranked_inputs(reading, target, 7)
+    assert np.allclose(controller.u, [0.1, -0.4, 0.1])
+    assert ranked.shape == (3, 7)
+    for m in range(3):  # each row: the seven inputs one action away, each once
+        assert np.allclose(np.sort(ranked[m]), np.sort(controller.u[m] + ACTIONS))
+    np.testing.assert_array_equal(ranked[0], ranked[2])  # same state, same target
+    assert np.allclose(controller(reading, target), ranked[:, 0])

@@ -303,3 +303,23 @@ def test_reset_in_equilibrium_holds_speed():
     for _ in range(30):
         reading = robot.step(u)
     assert np.allclose(reading.speed, target, atol=0.3)
+
+
+def test_restore_continues_exactly_as_from_the_snapshot():
+    robot = OmniRobot(RobotParams().replace(motor=MotorParams(latency_cycles=2)))
+    robot.reset(seed=3)
+    for _ in range(20):
+        robot.step(np.array([0.6, -0.2, 0.3]))
+    snap = robot.snapshot()
+    inputs = np.random.default_rng(0).uniform(-1, 1, (15, 3))
+    first = [robot.step(u).speed for u in inputs]
+    pose = robot.pose
+    reading = robot.restore(snap)
+    assert np.allclose(reading.speed, snap.out[3:6])
+    again = [robot.step(u).speed for u in inputs]
+    assert np.array_equal(np.array(first), np.array(again))  # noise draws included
+    assert np.array_equal(robot.pose, pose)
+    other = OmniRobot(robot.params)
+    other.reset(seed=99)
+    other.restore(snap)
+    assert np.array_equal(np.array([other.step(u).speed for u in inputs]), np.array(first))

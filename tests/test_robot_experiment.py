@@ -64,13 +64,20 @@ def test_command_writes_every_file_with_the_required_keys(tmp_path, monkeypatch)
         assert set(metrics[name]["body_speed_rmse"]) == {"vx", "vy", "omega"}
         assert 0.0 <= metrics[name]["settled_fraction"] <= 1.0
     assert set(metrics["collection_comparison"]) == {"levels", "delta_u", "mixed"}
-    # the model reference: an achievable count, never below the (approximate) bound's by much
+    # the bound is the search's (or the model reference's) achieved count, never above either
     reference = metrics["controllers"]["model_reference"]
-    assert reference["steps_outside_band"] >= 0.9 * metrics["bound"]["steps_outside_band"]
+    bound = metrics["bound"]
+    assert bound["achieved"] and not bound["approximation"]
+    assert bound["steps_outside_band"] <= reference["steps_outside_band"]
+    assert bound["steps_outside_band"] <= bound["search_steps_outside_band"]
+    assert set(bound["decoupled_dp"]) == set(TINY.reference_loads)
     for name in ("nfq_robot", "nfq_free_motor", "pid_joint"):
         assert metrics[name]["ratio_to_model_reference"] == pytest.approx(
             metrics[name]["steps_outside_band"] / reference["steps_outside_band"])
-    assert "Model reference (achievable)" in (out / "report.md").read_text()
+        assert metrics[name]["optimality_ratio"] == pytest.approx(
+            metrics[name]["steps_outside_band"] / bound["steps_outside_band"])
+    report = (out / "report.md").read_text()
+    assert "Model reference" in report and "rollout search" in report
     assert json.loads((out / "config.json").read_text())["seed"] == 3
     assert len(read_log(out / "transitions.parquet")) == TINY.transitions
 
@@ -172,6 +179,7 @@ def test_level_driving_collection_has_valid_actions_only():
     {"bound_load": "moon"},
     {"reference_loads": ("air", "ice")},
     {"hold_cycles": 0}, {"max_speed": 0.0}, {"episode_cycles": 2.5},
+    {"bound_search": {"horizon": 5}},
 ])
 def test_bad_config_errors(change):
     with pytest.raises(ValueError):

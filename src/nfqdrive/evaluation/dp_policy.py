@@ -76,21 +76,52 @@ class DPPolicyController:
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """Next input u per motor (normalised) from the reading (rad/s) and targets (rad/s)."""
+        self.u = self.ranked_inputs(reading, target, 1)[:, 0]
+        return self.u.copy()
+
+    def ranked_inputs(self, reading: Reading, target: np.ndarray, count: int) -> np.ndarray:
+        """The ``count`` inputs U (normalised, one integrating action from the present U) the
+        policy values best per motor, best first, shape (n_motors, count); column 0 is what
+        a call would return. Does not change the controller's U."""
         target = check_call(reading, target, self.u.size)
+        count = min(int(count), self.shifts.size)
         table = self.table
         k = table.u_grid.size
         w = table.nearest_speed_index(reading.speed)
         j = np.rint((self.u - table.u_grid[0]) / U_LATTICE_STEP).astype(np.int64)
-        for m in range(self.u.size):
-            plan = self._plan(target[m])
-            cols = np.clip(j[m] + self.shifts[self.order], 0, k - 1)
-            outside = np.abs(target[m] - table.reading[w[m], cols]) >= self.band
-            nxt = table.next_index[w[m], cols]
+        ranked = np.empty((self.u.size, count))
+        keys = np.round(target, 2)
+        # Motors with the same target share one plan: vectorised over them (a search drives
+        # many copies of one robot at once).
+        for key in np.unique(keys):
+            motors = np.flatnonzero(keys == key)
+            plan = self._plan(key)
+            cols = np.clip(j[motors, None] + self.shifts[self.order][None, :], 0, k - 1)
+            rows = w[motors, None]
+            goal = target[motors, None]
+            outside = np.abs(goal - table.reading[rows, cols]) >= self.band
+            nxt = table.next_index[rows, cols]
             # Counts tie often (e.g. wherever the current limit makes a larger step no faster);
             # among equal counts the action whose predicted speed ends nearer the target wins,
-            # the smallest |dU| after that.
-            closeness = np.abs(target[m] - table.speed_grid[nxt]) / (4.0 * self.limit)
+            # the smallest |dU| after that (the stable sort keeps self.order's |dU| order).
+            closeness = np.abs(goal - table.speed_grid[nxt]) / (4.0 * self.limit)
             value = outside + plan[nxt, cols] + closeness
-            best = cols[int(np.argmin(value))]
-            self.u[m] = np.clip(table.u_grid[best], self.u_min, self.u_max)
-        return self.u.copy()
+            best = np.argsort(value, axis=1, kind="stable")[:, :count]
+            ranked[motors] = table.u_grid[np.take_along_axis(cols, best, axis=1)]
+        return np.clip(ranked, self.u_min, self.u_max)
+
+    def cost_to_go(self, speed: np.ndarray, u: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The model's fewest cycles outside the band ahead (over ``horizon`` cycles) from
+        wheel speeds ``speed`` (rad/s) with inputs ``u`` held (normalised) while ``target``
+        (rad/s) holds, per motor: the tail estimate of a search."""
+        speed, u, target = (np.asarray(x, dtype=float) for x in (speed, u, target))
+        table = self.table
+        w = table.nearest_speed_index(speed)
+        j = np.clip(np.rint((u - table.u_grid[0]) / U_LATTICE_STEP).astype(np.int64), 0,
+                    table.u_grid.size - 1)
+        out = np.empty(speed.shape)
+        keys = np.round(target, 2)
+        for key in np.unique(keys):
+            motors = np.flatnonzero(keys == key)
+            out[motors] = self._plan(key)[w[motors], j[motors]]
+        return out

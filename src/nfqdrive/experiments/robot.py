@@ -18,10 +18,14 @@ inverse kinematics (nominal geometry, as the robot's software knows it): the pap
 (forward 0.5 m/s, then rotate 2 rad/s) and seeded chains of commands across the robot's range.
 Each wheel during each command is one task for :func:`~nfqdrive.evaluation.metrics.task_metrics`.
 
-The bound is an APPROXIMATION: the dynamic-programming bound of a single drive under the
-``floor`` load (:mod:`nfqdrive.evaluation.bound`), per wheel and command, starting from the
-floor's steady state at the previous command's target. A wheel on the robot is coupled to the
-others through the platform (its load changes with the motion), so no per-wheel bound is exact.
+The bound is a search (:mod:`nfqdrive.experiments.robot_search`): the same integrating
+actions tried on the noise-free robot, a rollout over the three wheels' joint actions with the
+single-drive DP policy as its base, per chain the fewer of the search's and the DP policy's
+counts. Both were achieved on that robot, so the bound is an upper limit of the robot's
+optimum (no exact programme exists for the coupled wheels). Beside it, the decoupled
+single-drive DP bounds (each wheel's command as a single drive under the ``floor`` or
+``heavy`` load) -- neither a bound of the coupled robot: a translation loads a wheel about
+twice as much as the floor load, a rotation less.
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ from nfqdrive.evaluation.rollout import Rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, TaskSet
 from nfqdrive.experiments.learning import LearningConfig, relabel, silent_copy
 from nfqdrive.experiments.reporting import fmt, json_default
+from nfqdrive.experiments.robot_search import RolloutSearchConfig, search_drive
 from nfqdrive.nfq import NFQConfig, QFunction, Transitions
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed, wheel_speeds
 
@@ -118,16 +123,19 @@ class RobotExperimentConfig:
     wheel_fraction: float = 0.9
     """Commands are scaled down until every wheel target is within this fraction of the
     robot's reachable wheel speed (:func:`~nfqdrive.plants.omni_robot.reachable_speed`)."""
+    bound_search: RolloutSearchConfig | None = field(default_factory=RolloutSearchConfig)
+    """The robot's bound: the rollout search on the noise-free robot (per chain the fewer of
+    its and the model reference's counts). None: the decoupled single-drive DP under
+    ``bound_load`` stands in (an approximation, not a bound of the coupled robot)."""
     bound_load: str = "floor"
-    """Single-motor load whose DP bound approximates a robot wheel's (see the module doc)."""
+    """Single-motor load of the model reference's drive model and of the decoupled DP."""
     model_reference: bool = True
     """Also drive the commands with :class:`~nfqdrive.evaluation.dp_policy.DPPolicyController`
-    (the bound's DP policy of the ``bound_load`` single drive) on the noise-free robot: an
-    achievable count, so an upper limit of the robot's optimum (the bound is a lower
-    estimate); every controller's steps are reported against it too."""
-    reference_loads: tuple[str, ...] = ("heavy",)
-    """Further single-motor loads whose DP bounds are reported beside (the robot's wheel
-    loads lie between floor and heavy: rotation about floor, translation heavier)."""
+    (the DP policy of the ``bound_load`` single drive) on the noise-free robot: the search's
+    base policy, an achievable count; every controller's steps are reported against it too."""
+    reference_loads: tuple[str, ...] = ("floor", "heavy")
+    """Single-motor loads whose decoupled DP bounds are reported beside (the robot's wheel
+    loads lie around them: rotation below floor, translation above)."""
     free_motor: LearningConfig = field(
         default_factory=lambda: LearningConfig(load="air", relabel_targets=4))
     """Learning run of the section III controller on the free motor (when none is given);
@@ -167,6 +175,10 @@ class RobotExperimentConfig:
         for load in (self.bound_load, *self.reference_loads):
             if load not in ("air", "floor", "heavy"):
                 raise ValueError(f"bound loads must be air, floor or heavy, got {load!r}")
+        if self.bound_search is not None and not isinstance(self.bound_search,
+                                                            RolloutSearchConfig):
+            raise ValueError("bound_search must be a RolloutSearchConfig or None, got "
+                             f"{self.bound_search!r}")
 
     @property
     def transitions(self) -> int:
@@ -178,6 +190,8 @@ class RobotExperimentConfig:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data["level_hold"] = list(self.level_hold)
         data["reference_loads"] = list(self.reference_loads)
+        data["bound_search"] = (None if self.bound_search is None
+                                else self.bound_search.to_dict())
         data["nfq"] = self.nfq.to_dict()
         data["task"] = self.task.to_dict()
         data["free_motor"] = self.free_motor.to_dict()
@@ -506,6 +520,37 @@ def chain_bound(chain: CommandChain, task: SpeedTaskConfig, load: str,
     return bound_for_tasks(tasks, np.asarray(task.action_values), task.band, p.motor)
 
 
+def search_run(chain: CommandChain, task: SpeedTaskConfig, search: RolloutSearchConfig,
+               params: RobotParams | None = None) -> DriveRun:
+    """``chain`` driven by the rollout search on the noise-free copy of the robot."""
+    p = params if params is not None else RobotParams()
+    targets = np.repeat(chain.wheel_targets(p), chain.cycles, axis=0)
+    out = search_drive(targets, task.action_values, task.band, p.ideal(), search,
+                       seed=chain.seed, motor=p.motor)
+    return DriveRun(target=targets, command=np.repeat(chain.twists, chain.cycles, axis=0),
+                    cycles=chain.cycles, cycle_time=p.motor.cycle_time, **out)
+
+
+def search_bounds(searched: list[DriveRun], reference: list[DriveRun] | None,
+                  band: float) -> tuple[list[np.ndarray], dict]:
+    """Per chain the steps per task of the better drive (search or model reference): the
+    robot's bound, each count achieved on the noise-free robot."""
+    bounds, chosen = [], []
+    for c, run in enumerate(searched):
+        candidates = [("search", run)] + ([("model_reference", reference[c])]
+                                          if reference is not None else [])
+        steps = [task_metrics(r.segments(), band).steps_outside_band for _, r in candidates]
+        best = int(np.argmin([s.sum() for s in steps]))
+        bounds.append(steps[best])
+        chosen.append(candidates[best][0])
+    info = {"method": "rollout search over joint actions on the noise-free robot (achieved: "
+                      "an upper limit of the optimum)",
+            "approximation": False, "achieved": True, "chain_source": chosen,
+            "search_steps_outside_band": int(sum(
+                task_metrics(r.segments(), band).steps_outside_band.sum() for r in searched))}
+    return bounds, info
+
+
 def score(runs: list[DriveRun], bounds: list[np.ndarray], band: float) -> dict:
     """Per-wheel and body-velocity figures of one controller over all chains (JSON-able)."""
     segments = [r.segments() for r in runs]
@@ -655,17 +700,27 @@ def run_robot_experiment(
     limit = config.wheel_fraction * float(reach.min())
     chains = evaluation_chains(config, limit, params)
 
-    say("bound (single-drive DP on the floor load, an approximation)")
     start = time.perf_counter()
-    bounds = [chain_bound(c, task.config, config.bound_load, params) for c in chains]
-    references = {load: [chain_bound(c, task.config, load, params) for c in chains]
-                  for load in config.reference_loads}
-    reference = None
-    if config.model_reference:
+    say(f"decoupled single-drive DP bounds ({', '.join(config.reference_loads)})")
+    decoupled = {load: [chain_bound(c, task.config, load, params) for c in chains]
+                 for load in dict.fromkeys((config.bound_load, *config.reference_loads))}
+    reference_runs = None
+    if config.model_reference or config.bound_search is not None:
         say(f"model reference (the {config.bound_load} drive's DP policy on the ideal robot)")
-        reference = score([drive(DPPolicyController(task.action_values, band, config.bound_load,
-                                                    params.motor), c, params.ideal())
-                           for c in chains], bounds, band)
+        reference_runs = [drive(DPPolicyController(task.action_values, band, config.bound_load,
+                                                   params.motor), c, params.ideal())
+                          for c in chains]
+    if config.bound_search is not None:
+        say("the bound: rollout search on the ideal robot")
+        searched = [search_run(c, task.config, config.bound_search, params) for c in chains]
+        bounds, bound_info = search_bounds(searched, reference_runs, band)
+        bound_info["search"] = config.bound_search.to_dict()
+    else:
+        bounds = decoupled[config.bound_load]
+        bound_info = {"method": f"decoupled single-drive DP ({config.bound_load} load), "
+                                "an approximation", "approximation": True}
+    reference = (score(reference_runs, bounds, band)
+                 if config.model_reference and reference_runs is not None else None)
     bound_seconds = time.perf_counter() - start
 
     # --- section IV proper: collect, train, evaluate (timed) ---------------------------------
@@ -707,14 +762,14 @@ def run_robot_experiment(
         scores[name] = score(runs[name], bounds, band)
     bound_steps = int(sum(int(b.sum()) for b in bounds))
     scores["bound"] = {"steps_outside_band": bound_steps, "optimality_ratio": 1.0,
-                       "settled_fraction": None, "body_speed_rmse": None,
-                       "load": config.bound_load, "approximation": True,
-                       "reference_loads": {load: int(sum(int(b.sum()) for b in ref))
-                                           for load, ref in references.items()}}
+                       "settled_fraction": None, "body_speed_rmse": None, **bound_info,
+                       "decoupled_dp": {load: int(sum(int(b.sum()) for b in ref))
+                                        for load, ref in decoupled.items()
+                                        if load in config.reference_loads}}
     for name in CONTROLLER_NAMES:
-        scores[name]["ratio_against_reference_loads"] = {
+        scores[name]["ratio_against_decoupled_dp"] = {
             load: optimality_ratio(scores[name]["steps_outside_band"], steps)
-            for load, steps in scores["bound"]["reference_loads"].items()}
+            for load, steps in scores["bound"]["decoupled_dp"].items()}
     if reference is not None:
         reference["robot"] = "ideal (noise-free) copy"
         reference["model_load"] = config.bound_load
@@ -897,33 +952,50 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
             f"{fmt(m['settled_fraction'])} | {m['unsettled_tasks']} | "
             f"{fmt(m['max_overshoot'], 1)} | {fmt(m['mean_steady_state_error'], 2)} | "
             f"{_rmse(m['body_speed_rmse'])} |")
-    lines.append(f"| bound (APPROXIMATION: single drive, `{config.bound_load}` load) | "
-                 f"{c['bound']['steps_outside_band']} | 1.00 | - | - | - | - | - |")
-    for load, steps in c["bound"]["reference_loads"].items():
-        ratios = ", ".join(f"{name} {fmt(c[name]['ratio_against_reference_loads'][load])}"
-                           for name in CONTROLLER_NAMES)
-        lines += ["", f"Reference: the same bound under the `{load}` load: {steps} steps; "
-                  f"ratios against it: {ratios}."]
+    bound = c["bound"]
+    if bound.get("achieved"):
+        label = "bound (rollout search, noise-free robot)"
+    else:
+        label = f"bound (APPROXIMATION: single drive, `{config.bound_load}` load)"
+    lines.append(f"| {label} | {bound['steps_outside_band']} | 1.00 | - | - | - | - | - |")
     if "model_reference" in c:
         ref = c["model_reference"]
         ratios = ", ".join(f"{name} {fmt(c[name]['ratio_to_model_reference'])}"
                            for name in CONTROLLER_NAMES)
         lines += [
-            "", f"Model reference (achievable): the `{config.bound_load}` drive's DP policy "
-            "(greedy on the bound's cost-to-go, `DPPolicyController`) driving the noise-free "
-            f"robot: {ref['steps_outside_band']} steps (ratio {fmt(ref['optimality_ratio'])} "
-            f"to the bound), settled {fmt(ref['settled_fraction'])}. A controller did that on "
-            "this robot, so the robot's optimum is at most this count (the bound is only an "
-            "approximate lower estimate: a rotation loads each wheel less than the floor "
-            f"load does); steps against it: {ratios}."]
+            "", f"Model reference: the `{config.bound_load}` drive's DP policy (greedy on the "
+            "single-drive DP's cost-to-go, `DPPolicyController`) driving the noise-free robot: "
+            f"{ref['steps_outside_band']} steps (ratio {fmt(ref['optimality_ratio'])} to the "
+            f"bound), settled {fmt(ref['settled_fraction'])}; steps against it: {ratios}."]
+    if bound.get("achieved"):
+        search = bound["search"]
+        lines += [
+            "", "The bound is a search, as the evaluation notes define the limit: the task's "
+            "integrating actions tried on a noise-free copy of the robot. Each cycle every "
+            f"wheel's {search['candidates_per_wheel']} best actions by the DP policy are combined "
+            f"({search['candidates_per_wheel'] ** 3} joint candidates), each simulated "
+            f"{search['horizon']} cycles ahead on a copy of the robot (then the DP policy), "
+            "scored by the readings outside the band plus the DP's cost-to-go; per chain the "
+            "fewer of the search's and the model reference's counts "
+            f"(search alone: {bound['search_steps_outside_band']} steps; chains from: "
+            f"{', '.join(bound['chain_source'])}). Every count was achieved by a controller "
+            "on that robot, so the robot's optimum is at most the bound: a controller's true "
+            "optimality ratio is at least the one shown (`python -m benchmarks.robot_search` "
+            "measures how the bound moves when the search looks harder)."]
+    if bound.get("decoupled_dp"):
+        ratios = "; ".join(
+            f"`{load}` {steps} steps (" + ", ".join(
+                f"{name} {fmt(c[name]['ratio_against_decoupled_dp'][load])}"
+                for name in CONTROLLER_NAMES) + ")"
+            for load, steps in bound["decoupled_dp"].items())
+        lines += [
+            "", "Decoupled single-drive DP (each wheel's command scored as a single drive "
+            "under one load, dynamic programming on the noise-free drive, from that load's "
+            f"steady state at the previous target), with each controller's ratio: {ratios}. "
+            "Neither is a bound of the coupled robot: a translation shares the robot's mass "
+            "over three wheels at 120 deg and loads each about twice as much as the floor "
+            "load, a rotation less (`python -m benchmarks.robot_reach`)."]
     lines += [
-        "",
-        "The bound is not exact for the coupled robot: each wheel's command is scored as a "
-        f"single drive under the `{config.bound_load}` load (dynamic programming on the "
-        "noise-free drive with the same integrating actions), starting from that load's steady "
-        "state at the previous command's target. A robot wheel's load depends on the motion "
-        "(translation is heavier than the floor load, rotation lighter), so a ratio below 1 "
-        "is possible.",
         "",
         f"Free-motor controller: {metrics['baselines']['nfq_free_motor']['source']}. PID: "
         f"{metrics['baselines']['pid_joint']['source']}; gains "
@@ -938,7 +1010,7 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
         m = metrics["fig10"][name]
         lines.append(f"| {name} | {m['steps_outside_band']} | {fmt(m['settled_fraction'])} | "
                      f"{_rmse(m['body_speed_rmse'])} |")
-    lines += [f"| bound (approximation) | {metrics['fig10']['bound']['steps_outside_band']} "
+    lines += [f"| bound | {metrics['fig10']['bound']['steps_outside_band']} "
               "| - | - |", "",
               "## Which random driving", "",
               "| collection | optimality ratio | settled | body RMSE vx / vy / omega "

@@ -743,6 +743,44 @@ class OmniRobot:
         diagnostic of the solver's effort)."""
         return float(self._out[_SWEEPS])
 
+    # ------------------------------------------------------------------ search support
+    def snapshot(self) -> RobotSnapshot:
+        """Everything :meth:`restore` needs to continue exactly from now (physics, latency
+        queue, roller phases, noise generator), for planners that try actions on a copy."""
+        return RobotSnapshot(
+            state=self._state.copy(), out=self._out.copy(),
+            queue=tuple(u.copy() for u in self._queue), geometry=self._geometry.copy(),
+            time=self.time, rng_state=self._rng.bit_generator.state,
+            clipped_inputs=self.clipped_inputs)
+
+    def restore(self, snapshot: RobotSnapshot) -> Reading:
+        """Continue from ``snapshot`` (of a robot with the same params); returns the reading
+        the robot gave when it was taken."""
+        if snapshot.state.shape != self._state.shape:
+            raise ValueError("snapshot is not of an OmniRobot's state")
+        self._state[:] = snapshot.state
+        self._out = snapshot.out.copy()
+        self._queue = deque(u.copy() for u in snapshot.queue)
+        self._geometry[:] = snapshot.geometry
+        self.time = snapshot.time
+        self._rng.bit_generator.state = snapshot.rng_state
+        self.clipped_inputs = snapshot.clipped_inputs
+        return Reading(current=self._out[_CURRENT:_CURRENT + 3].copy(),
+                       speed=self._out[_SPEED:_SPEED + 3].copy())
+
+
+@dataclass(frozen=True)
+class RobotSnapshot:
+    """A copy of an :class:`OmniRobot`'s complete state (:meth:`OmniRobot.snapshot`)."""
+
+    state: np.ndarray
+    out: np.ndarray
+    queue: tuple[np.ndarray, ...]
+    geometry: np.ndarray
+    time: float
+    rng_state: dict
+    clipped_inputs: int
+
 
 
 def _quiet(params: RobotParams) -> RobotParams:
