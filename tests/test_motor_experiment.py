@@ -91,12 +91,13 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
     result = CliRunner().invoke(app, [
         "motor", "--out", str(tmp_path), "--episodes", "4", "--epochs", "20",
         "--relabel", "1", "--curve-seeds", "2", "--eval-tasks", "3", "--hidden", "6,5",
-        "--relabel-near", "0.25"])
+        "--relabel-near", "0.25", "--inband-cost", "0.5"])
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["learning"]["nfq"]["hidden"] == [6, 5]
     assert config["learning"]["relabel_near_fraction"] == 0.25
     assert config["learning"]["task"]["target_fraction"] == default_learning().task.target_fraction
+    assert config["learning"]["task"]["inband_cost"] == 0.5
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["transitions"] == 400
     for key in ("interaction_seconds", "training_seconds"):

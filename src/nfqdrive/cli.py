@@ -74,6 +74,10 @@ def motor(
         str, typer.Option(help="Hidden layer widths of the Q-network, comma-separated "
                           "(the paper: 10,10).")
     ] = "20,20",
+    inband_cost: Annotated[
+        float, typer.Option(min=0.0, max=0.99, help="Cost shaping inside the band: a cycle "
+                            "with error E costs c * this * (E / band)^2 (0: eq. (2) exactly).")
+    ] = 0.95,
     curve_seeds: Annotated[
         int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")
     ] = 5,
@@ -103,9 +107,11 @@ def motor(
                                   seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(f"{hidden!r}: {exc}", param_hint="--hidden") from None
-    learning = dataclasses.replace(default_learning(), load=load, episodes=episodes,
+    base = default_learning()
+    learning = dataclasses.replace(base, load=load, episodes=episodes,
                                    relabel_targets=relabel, relabel_near_fraction=relabel_near,
-                                   seed=seed, nfq=nfq)
+                                   seed=seed, nfq=nfq,
+                                   task=dataclasses.replace(base.task, inband_cost=inband_cost))
     config = MotorExperimentConfig(learning=learning, curve_seeds=curve_seeds,
                                    eval_tasks=eval_tasks)
     metrics = run_motor_experiment(out, config, progress=typer.echo)

@@ -36,9 +36,10 @@ from nfqdrive.plants.protocol import Reading
 
 @dataclass(frozen=True)
 class RolloutSearchConfig:
-    """How hard the search looks (the defaults: ~30 ms per cycle of the chain here)."""
+    """How hard the search looks (the defaults: ~40 ms per cycle of the chain here; the README
+    shows the bound at other settings)."""
 
-    horizon: int = 10
+    horizon: int = 30
     """Cycles each joint candidate is simulated ahead (>= 1): its own cycle, then the base
     policy's."""
     candidates_per_wheel: int = 3
