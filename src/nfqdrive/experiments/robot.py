@@ -80,8 +80,9 @@ class RobotExperimentConfig:
     each episode, with a new random target per wheel (targets only set the E column)."""
     collection: str = "delta_u"
     """Kind of random driving the reported controller learns from (:data:`COLLECTIONS`).
-    ``delta_u`` measured best: without relabelling over seeds 0-4, median optimality ratio
-    1.74 against 1.79 for ``levels`` (which failed outright on seed 0: 15.6) and 1.87 for
+    ``delta_u`` measured best (ratios here against the decoupled floor-load DP, the bound
+    before the search): without relabelling over seeds 0-4, median optimality ratio 1.74
+    against 1.79 for ``levels`` (which failed outright on seed 0: 15.6) and 1.87 for
     ``mixed``; with 4 relabelled copies on seed 0: 1.66, 1.75, 1.73."""
     hold_cycles: int = 1
     """``delta_u`` driving: cycles each random dU is repeated (1 = a fresh draw each cycle)."""
@@ -90,14 +91,15 @@ class RobotExperimentConfig:
     compare_collections: bool = True
     """Also learn from the other kind of random driving (same budget, seed) and report both."""
     iterations: int = 30
-    """NFQ iterations on the pooled transitions (the paper: 30). Measured over seeds 0-7:
-    40 iterations gave a median optimality ratio of 1.75 against 1.80 and every task settled
-    in 5 of 8 seeds against 2 of 8 - better, not decisively; the paper's value stays."""
+    """NFQ iterations on the pooled transitions (the paper: 30). Measured over seeds 0-7
+    (against the floor-load DP): 40 iterations gave a median optimality ratio of 1.75
+    against 1.80 and every task settled in 5 of 8 seeds against 2 of 8 - better, not
+    decisively; the paper's value stays."""
     relabel_targets: int = 4
     """Extra copies of every transition with other random targets (0 = the paper's method).
-    Measured on seeds 0, 3, 4, 6, 7: 4 copies gave optimality ratios 1.61-1.69 (median 1.66)
-    where none gave 1.70-3.24 (median 2.07), for 3.3x the training time (~40 s against
-    ~12 s here); 2 copies: no clear gain on seeds 3, 6, 7."""
+    Measured on seeds 0, 3, 4, 6, 7 (against the floor-load DP): 4 copies gave ratios
+    1.61-1.69 (median 1.66) where none gave 1.70-3.24 (median 2.07), for 3.3x the training
+    time (~40 s against ~12 s here); 2 copies: no clear gain on seeds 3, 6, 7."""
     relabel_near_fraction: float = 0.0
     """Share of the relabelled targets drawn near the recorded wheel speed (normal, std three
     bands) instead of uniform over the range (as ``LearningConfig.relabel_near_fraction``)."""
