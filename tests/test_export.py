@@ -107,10 +107,17 @@ def _make(kind: str) -> NFQController:
         q = _random_q(task, rng, (), "sigmoid", "linear",
                       input_scale=1.0 / np.array([5.0, 0.5, 50.0, 50.0, 0.15]))
         return NFQController(q, task)
+    if kind == "averaged":
+        # QFunction.average's layout: stacked hidden layers, the members' sigmoid outputs as
+        # a hidden layer, one linear unit averaging them
+        scale = 1.0 / np.array([5.0, 0.5, 50.0, 50.0, 0.15])
+        members = [_random_q(task, rng, (8, 6), "sigmoid", "sigmoid", input_scale=scale)
+                   for _ in range(3)]
+        return NFQController(QFunction.average(members), task)
     raise ValueError(kind)
 
 
-KINDS = ["untrained", "trained", "tanh-linear", "one-hidden", "no-hidden"]
+KINDS = ["untrained", "trained", "tanh-linear", "one-hidden", "no-hidden", "averaged"]
 
 
 @pytest.fixture(scope="module", params=KINDS)

@@ -1,5 +1,6 @@
 """Tests for the section III experiment: the learning loop and `nfqdrive motor`."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -91,13 +92,14 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
     result = CliRunner().invoke(app, [
         "motor", "--out", str(tmp_path), "--episodes", "4", "--epochs", "20",
         "--relabel", "1", "--curve-seeds", "2", "--eval-tasks", "3", "--hidden", "6,5",
-        "--relabel-near", "0.25", "--inband-cost", "0.5"])
+        "--relabel-near", "0.25", "--inband-cost", "0.5", "--average-last", "2"])
     assert result.exit_code == 0, result.output
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["learning"]["nfq"]["hidden"] == [6, 5]
     assert config["learning"]["relabel_near_fraction"] == 0.25
     assert config["learning"]["task"]["target_fraction"] == default_learning().task.target_fraction
     assert config["learning"]["task"]["inband_cost"] == 0.5
+    assert config["learning"]["average_last"] == 2
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["transitions"] == 400
     for key in ("interaction_seconds", "training_seconds"):
@@ -141,3 +143,17 @@ def test_low_target_share_draws_episode_targets_near_zero():
         > 0.2 * limit
     with pytest.raises(ValueError, match="low_target_share"):
         LearningConfig(low_target_share=1.5)
+
+
+def test_average_last_averages_the_newest_q_functions_and_leaves_collection_alone():
+    config = LearningConfig(episodes=6, nfq=NFQConfig(epochs=5, hidden=(4, 3)), seed=2)
+    plain = learn_growing_batch(config)
+    averaged = learn_growing_batch(dataclasses.replace(config, average_last=2))
+    np.testing.assert_array_equal(averaged.transitions.states, plain.transitions.states)
+    states = plain.transitions.states[:200]
+    qs = [q for _, q in plain.snapshots]
+    np.testing.assert_allclose(averaged.controller.q(states),
+                               (qs[-1](states) + qs[-2](states)) / 2, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(averaged.snapshots[0][1](states), qs[0](states), rtol=1e-12)
+    with pytest.raises(ValueError, match="average_last"):
+        LearningConfig(average_last=0)

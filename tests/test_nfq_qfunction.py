@@ -209,3 +209,42 @@ def test_single_state_greedy_is_fast_enough_for_a_33ms_loop():
         q.greedy(s)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 1e-3
+
+
+def _members(acts, hidden, count):
+    base = random_q(hidden, acts)
+    out = [base]
+    for seed in range(1, count):
+        other = random_q(hidden, acts, seed=seed)
+        out.append(QFunction(other.layers, acts, base.action_values,
+                             input_offset=base.input_offset, input_scale=base.input_scale,
+                             target_scale=base.target_scale))
+    return out
+
+
+@pytest.mark.parametrize(("acts", "hidden"), [
+    (("sigmoid", "sigmoid", "sigmoid"), (10, 10)), (("tanh", "linear"), (6,)),
+    (("sigmoid",), ()),
+])
+def test_average_is_one_network_with_the_members_mean_q(acts, hidden, tmp_path):
+    members = _members(acts, hidden, 3)
+    mean = QFunction.average(members)
+    states = np.random.default_rng(2).normal(size=(50, 4))
+    expected = np.mean([q(states) for q in members], axis=0)
+    np.testing.assert_allclose(mean(states), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(by_the_docstring(mean, states), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(mean.greedy(states), expected.argmin(axis=1))
+    mean.save(tmp_path / "mean.npz")
+    np.testing.assert_allclose(QFunction.load(tmp_path / "mean.npz")(states), expected,
+                               rtol=1e-12, atol=1e-12)
+    assert QFunction.average(members[:1]) is members[0]
+
+
+def test_average_refuses_mismatched_members():
+    members = _members(("sigmoid", "sigmoid", "sigmoid"), (10, 10), 2)
+    with pytest.raises(ValueError, match="at least one"):
+        QFunction.average([])
+    with pytest.raises(ValueError, match="member 1"):
+        QFunction.average([members[0], random_q((10, 10), seed=5)])  # other input scaling
+    with pytest.raises(ValueError, match="member 1"):
+        QFunction.average([members[0], random_q((8, 10))])

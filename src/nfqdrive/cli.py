@@ -78,6 +78,10 @@ def motor(
         float, typer.Option(min=0.0, max=0.99, help="Cost shaping inside the band: a cycle "
                             "with error E costs c * this * (E / band)^2 (0: eq. (2) exactly).")
     ] = 0.95,
+    average_last: Annotated[
+        int, typer.Option(min=1, help="The controller averages the Q-functions of the last N "
+                          "NFQ calls (one network, N times as wide; 1: the newest alone).")
+    ] = 5,
     curve_seeds: Annotated[
         int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")
     ] = 5,
@@ -110,7 +114,7 @@ def motor(
     base = default_learning()
     learning = dataclasses.replace(base, load=load, episodes=episodes,
                                    relabel_targets=relabel, relabel_near_fraction=relabel_near,
-                                   seed=seed, nfq=nfq,
+                                   seed=seed, nfq=nfq, average_last=average_last,
                                    task=dataclasses.replace(base.task, inband_cost=inband_cost))
     config = MotorExperimentConfig(learning=learning, curve_seeds=curve_seeds,
                                    eval_tasks=eval_tasks)

@@ -55,6 +55,10 @@ class LearningConfig:
     """E (rad/s) that maps to one network input unit; the other inputs keep their nominal
     magnitudes (I 5 A, U 0.5, w 50 rad/s, dU 0.15). A smaller value spreads the band
     (|E| < 5 rad/s) over more of the first layer's sigmoid range."""
+    average_last: int = 1
+    """The controller (and every learning-curve point) averages the Q-functions of the last
+    this many NFQ calls (:meth:`~nfqdrive.nfq.QFunction.average`: one network, N times as
+    wide); collection still acts on the newest. 1 = the newest alone (the paper)."""
     task: SpeedTaskConfig = field(default_factory=SpeedTaskConfig)
     """The control task (actions dU, band, cost c, episode length, target range)."""
     nfq: NFQConfig = field(default_factory=NFQConfig)
@@ -75,6 +79,9 @@ class LearningConfig:
             raise ValueError(f"low_target_share must be in [0, 1], got {self.low_target_share}")
         if self.relabel_targets < 0:
             raise ValueError(f"relabel_targets must be >= 0, got {self.relabel_targets}")
+        if isinstance(self.average_last, bool) or not isinstance(self.average_last, int) \
+                or self.average_last < 1:
+            raise ValueError(f"average_last must be an int >= 1, got {self.average_last!r}")
         if self.hold_patterns < 0:
             raise ValueError(f"hold_patterns must be >= 0, got {self.hold_patterns}")
         if self.hold_patterns > 0 and 0.0 not in self.task.action_values:
@@ -99,7 +106,8 @@ class LearningResult:
     training_seconds: float
     """Wall time spent in NFQ, s."""
     snapshots: list[tuple[int, QFunction]]
-    """(transitions so far, Q-function) after every NFQ call, for learning curves."""
+    """(transitions so far, Q-function) after every NFQ call, for learning curves (averaged
+    over the last ``average_last`` calls, as the controller)."""
     early_trace: dict[str, np.ndarray]
     """The first episodes' speed, target, U and chosen dU (paper fig. 5)."""
 
@@ -205,6 +213,7 @@ def learn_growing_batch(
     recorded: list[Transitions] = []
     patterns: list[Transitions] = []  # recorded plus relabelled copies, fixed once made
     snapshots: list[tuple[int, QFunction]] = []
+    newest: list[QFunction] = []  # the last average_last calls' Q-functions
     trace = {k: [] for k in ("speed", "target", "u", "delta_u")}
     training_seconds = 0.0
     trained: QFunction | None = None
@@ -250,7 +259,8 @@ def learn_growing_batch(
                 trained = fit(pattern_set, task.action_values, nfq_config,
                               config.iterations_per_fit, q=start_q, goal_states=goals)
                 training_seconds += time.perf_counter() - start
-                snapshots.append((sum(len(r) for r in recorded), trained))
+                newest = [*newest, trained][-config.average_last:]
+                snapshots.append((sum(len(r) for r in recorded), QFunction.average(newest)))
                 controller.q = trained
             if progress is not None:
                 progress(episode + 1, config.episodes)
@@ -258,7 +268,7 @@ def learn_growing_batch(
         if log is not None:
             log.close()
     data = Transitions.concatenate(recorded)
-    final = NFQController(trained if trained is not None else q, task)
+    final = NFQController(snapshots[-1][1] if snapshots else q, task)
     return LearningResult(
         controller=final,
         transitions=data,

@@ -29,11 +29,12 @@ def default_learning() -> LearningConfig:
     relabelled copies of each transition, half of their targets near the recorded speed,
     hidden layers of 20 units instead of the paper's 10, training targets within +-82 % of
     the load's reachable speed (+-99 rad/s on the free wheel; evaluation still spans +-90 %),
-    a fifth of the episodes with a low target (within +-20 % of that range), and a cost that
+    a fifth of the episodes with a low target (within +-20 % of that range), a cost that
     rises inside the band towards its edge (``inband_cost`` 0.95: c * 0.95 * (E / band)^2 in
-    the band, c outside); each measured: README."""
+    the band, c outside), and a controller averaging the last five NFQ calls' Q-functions
+    (``average_last``); each measured: README."""
     return LearningConfig(relabel_targets=9, relabel_near_fraction=0.5, low_target_share=0.2,
-                          nfq=NFQConfig(hidden=(20, 20)),
+                          average_last=5, nfq=NFQConfig(hidden=(20, 20)),
                           task=SpeedTaskConfig(target_fraction=0.82, inband_cost=0.95))
 
 

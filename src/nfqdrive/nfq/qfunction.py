@@ -113,6 +113,60 @@ class QFunction:
         self.metadata: dict[str, Any] = dict(metadata or {})
         self._fold()
 
+    @classmethod
+    def average(cls, members: Sequence[QFunction]) -> QFunction:
+        """One network whose Q is the mean of ``members``' Q (an ensemble, e.g. of the last
+        NFQ iterations), so every consumer of a QFunction -- controller, file, exporters --
+        takes it unchanged.
+
+        The members' hidden layers are stacked side by side (block-diagonal weights, the
+        first layer sharing the inputs); their output units become a hidden layer of
+        ``len(members)`` units and one linear unit averages them (for linear output units
+        the average is folded into the last layer instead). Members must agree on
+        activations, layer sizes, input scaling, target scale and action values. One member
+        is returned as it is.
+        """
+        members = list(members)
+        if not members:
+            raise ValueError("QFunction.average needs at least one member")
+        first = members[0]
+        if len(members) == 1:
+            return first
+        for i, q in enumerate(members[1:], start=1):
+            same = (
+                q.activations == first.activations
+                and [w.shape for w, _ in q.layers] == [w.shape for w, _ in first.layers]
+                and np.array_equal(q.input_offset, first.input_offset)
+                and np.array_equal(q.input_scale, first.input_scale)
+                and q.target_scale == first.target_scale
+                and np.array_equal(q.action_values, first.action_values)
+            )
+            if not same:
+                raise ValueError(
+                    f"QFunction.average: member {i} differs from member 0 in activations, "
+                    "layer sizes, input scaling, target scale or action values"
+                )
+        # SciPy only here: evaluating a QFunction needs NumPy alone (e.g. on the robot).
+        from scipy.linalg import block_diag
+
+        k = len(members)
+        layers = [(np.vstack([q.layers[0][0] for q in members]),
+                   np.concatenate([q.layers[0][1] for q in members]))]
+        for depth in range(1, len(first.layers)):
+            layers.append((block_diag(*[q.layers[depth][0] for q in members]),
+                           np.concatenate([q.layers[depth][1] for q in members])))
+        activations = list(first.activations)
+        if activations[-1] == "linear":
+            w_out, b_out = layers[-1]  # (k, k * h): the mean of linear units is linear
+            layers[-1] = (w_out.sum(axis=0, keepdims=True) / k,
+                          np.array([b_out.mean()]))
+        else:
+            layers.append((np.full((1, k), 1.0 / k), np.zeros(1)))
+            activations.append("linear")
+        return cls(layers, activations, first.action_values, input_offset=first.input_offset,
+                   input_scale=first.input_scale, target_scale=first.target_scale,
+                   config=first.config, metadata={"average_of": k})
+
     @property
     def n_actions(self) -> int:
         """Number of actions in the action set."""
