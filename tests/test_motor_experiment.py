@@ -117,6 +117,9 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
         assert (tmp_path / name).exists(), name
     NFQController.load(tmp_path / "controller.npz")
     assert len(read_log(tmp_path / "transitions.parquet")) == 400
+    report = (tmp_path / "report.md").read_text()
+    assert "5-6-5-1 sigmoid, the controller averaging the last 2" in report
+    assert "c * 0.5 * (E / band)^2 inside" in report
 
 
 def test_motor_command_rejects_an_unknown_load(tmp_path):

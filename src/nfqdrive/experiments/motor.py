@@ -208,8 +208,18 @@ def render_report(metrics: dict, config: MotorExperimentConfig, paths: dict,
         f"the paper: {lc.episodes} episodes of {lc.task.episode_cycles} cycles, "
         f"epsilon = {lc.epsilon}, NFQ ({lc.iterations_per_fit} iterations of "
         f"{lc.nfq.epochs} Rprop epochs) after every {lc.episodes_per_fit} episodes; "
-        f"relabelled targets per transition: {lc.relabel_targets}; seed {lc.seed}.",
+        f"relabelled targets per transition: {lc.relabel_targets} "
+        f"({lc.relabel_near_fraction:.0%} near the recorded speed); seed {lc.seed}.",
         "",
+        "- network: " + "-".join(str(n) for n in (5, *lc.nfq.hidden, 1)) + " sigmoid"
+        + (f", the controller averaging the last {lc.average_last} NFQ calls' Q-functions"
+           if lc.average_last > 1 else ""),
+        f"- training targets within +-{lc.task.target_fraction:.0%} of the reachable speed"
+        f" ({lc.low_target_share:.0%} of the episodes within +-20 % of that); cost "
+        + (f"c = {lc.task.step_cost:g} outside the band, c * {lc.task.inband_cost:g} * "
+           "(E / band)^2 inside" if lc.task.inband_cost > 0 else
+           f"eq. (2), c = {lc.task.step_cost:g}")
+        + f" (charged on the {'next' if lc.task.cost_on == 'next' else 'current'} state)",
         f"- transitions: {metrics['transitions']} "
         f"({metrics['interaction_seconds']:.0f} s of interaction)",
         f"- NFQ training time: {metrics['training_seconds']:.1f} s",
