@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from nfqdrive.cli import app
 from nfqdrive.control.nfq_controller import NFQController, untrained_q
+from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.data import read_log
 from nfqdrive.evaluation.bound import bound_for_tasks
 from nfqdrive.evaluation.metrics import optimality_ratio, task_metrics
@@ -73,6 +74,11 @@ def test_hold_patterns_are_zero_cost_self_loops_under_the_hold_action_inside_the
     # The other state columns are recorded ones.
     recorded = {tuple(row) for row in data.states[:, [0, 1, 3]]}
     assert all(tuple(row) in recorded for row in hold.states[:, [0, 1, 3]])
+    # With in-band shaping a hold costs what the task charges there, not zero.
+    shaped = SpeedTask(SpeedTaskConfig(inband_cost=0.5))
+    hold = hold_transitions(data, shaped, 50, np.random.default_rng(1))
+    np.testing.assert_allclose(hold.costs, 0.01 * 0.5 * (hold.states[:, 2] / 5.0) ** 2)
+    assert hold.costs.max() > 0.0
     # The learning loop runs with them.
     learn_growing_batch(LearningConfig(episodes=2, hold_patterns=0.5, nfq=NFQConfig(epochs=2)))
     with pytest.raises(ValueError):

@@ -146,17 +146,19 @@ def goal_states(transitions: Transitions, task: SpeedTask, rng: np.random.Genera
 
 def hold_transitions(transitions: Transitions, task: SpeedTask, count: int,
                      rng: np.random.Generator) -> Transitions:
-    """``count`` artificial hold patterns: (s in the band, dU = 0, cost 0, s' = s).
+    """``count`` artificial hold patterns: (s in the band, dU = 0, the task's cost, s' = s).
 
     States are drawn from ``transitions`` with E replaced by a uniform value in +-band/2;
-    each is a self-loop under the action 0.0, so its NFQ target is gamma * min_b Q(s, b).
+    each is a self-loop under the action 0.0, so its NFQ target is its in-band cost (0 under
+    eq. (2)) + gamma * min_b Q(s, b).
     """
     rows = rng.integers(len(transitions), size=count)
     states = transitions.states[rows].copy()
     states[:, 2] = rng.uniform(-0.5, 0.5, count) * task.config.band
     hold = int(np.flatnonzero(task.action_values == 0.0)[0])
-    return Transitions(states, np.full(count, hold, dtype=np.int64), np.zeros(count),
-                       states.copy(), np.zeros(count, dtype=bool))
+    return Transitions(states, np.full(count, hold, dtype=np.int64),
+                       task.transition_cost(states, states), states.copy(),
+                       np.zeros(count, dtype=bool))
 
 
 def silent_copy(q: QFunction, target_scale: float = 1.0) -> QFunction:

@@ -537,19 +537,19 @@ def search_bounds(searched: list[DriveRun], reference: list[DriveRun] | None,
                   band: float) -> tuple[list[np.ndarray], dict]:
     """Per chain the steps per task of the better drive (search or model reference): the
     robot's bound, each count achieved on the noise-free robot."""
-    bounds, chosen = [], []
+    bounds, chosen, search_steps = [], [], 0
     for c, run in enumerate(searched):
         candidates = [("search", run)] + ([("model_reference", reference[c])]
                                           if reference is not None else [])
         steps = [task_metrics(r.segments(), band).steps_outside_band for _, r in candidates]
+        search_steps += int(steps[0].sum())
         best = int(np.argmin([s.sum() for s in steps]))
         bounds.append(steps[best])
         chosen.append(candidates[best][0])
     info = {"method": "rollout search over joint actions on the noise-free robot (achieved: "
                       "an upper limit of the optimum)",
             "approximation": False, "achieved": True, "chain_source": chosen,
-            "search_steps_outside_band": int(sum(
-                task_metrics(r.segments(), band).steps_outside_band.sum() for r in searched))}
+            "search_steps_outside_band": search_steps}
     return bounds, info
 
 
@@ -704,8 +704,11 @@ def run_robot_experiment(
 
     start = time.perf_counter()
     say(f"decoupled single-drive DP bounds ({', '.join(config.reference_loads)})")
+    # the bound_load DP is needed as well only when it stands in for the bound
+    loads = (config.reference_loads if config.bound_search is not None
+             else (config.bound_load, *config.reference_loads))
     decoupled = {load: [chain_bound(c, task.config, load, params) for c in chains]
-                 for load in dict.fromkeys((config.bound_load, *config.reference_loads))}
+                 for load in dict.fromkeys(loads)}
     reference_runs = None
     if config.model_reference or config.bound_search is not None:
         say(f"model reference (the {config.bound_load} drive's DP policy on the ideal robot)")
@@ -721,8 +724,7 @@ def run_robot_experiment(
         bounds = decoupled[config.bound_load]
         bound_info = {"method": f"decoupled single-drive DP ({config.bound_load} load), "
                                 "an approximation", "approximation": True}
-    reference = (score(reference_runs, bounds, band)
-                 if config.model_reference and reference_runs is not None else None)
+    reference = score(reference_runs, bounds, band) if config.model_reference else None
     bound_seconds = time.perf_counter() - start
 
     # --- section IV proper: collect, train, evaluate (timed) ---------------------------------
@@ -765,9 +767,8 @@ def run_robot_experiment(
     bound_steps = int(sum(int(b.sum()) for b in bounds))
     scores["bound"] = {"steps_outside_band": bound_steps, "optimality_ratio": 1.0,
                        "settled_fraction": None, "body_speed_rmse": None, **bound_info,
-                       "decoupled_dp": {load: int(sum(int(b.sum()) for b in ref))
-                                        for load, ref in decoupled.items()
-                                        if load in config.reference_loads}}
+                       "decoupled_dp": {load: int(sum(int(b.sum()) for b in decoupled[load]))
+                                        for load in config.reference_loads}}
     for name in CONTROLLER_NAMES:
         scores[name]["ratio_against_decoupled_dp"] = {
             load: optimality_ratio(scores[name]["steps_outside_band"], steps)
