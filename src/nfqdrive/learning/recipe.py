@@ -74,9 +74,12 @@ class Recipe:
     discount_horizon: float = PAPER_CYCLE_TIME / -math.log(0.95)
     """Time constant of the discount, s: gamma per cycle = exp(-cycle_time / this), which is
     the paper's 0.95 at 33 ms (0.643 s)."""
-    nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20)))
-    """Network and Rprop settings (hidden layers of 20 instead of the paper's 10). Its
-    ``discount`` and ``seed`` are set per run from :attr:`discount_horizon` and the run's seed."""
+    nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20), delta_max=1.0))
+    """Network and Rprop settings: hidden layers of 20 instead of the paper's 10, and Rprop's
+    largest step 1 instead of 50, because over 30 warm-started NFQ calls the larger steps let
+    weights grow to 1e4-1e5 and late calls unlearn a good controller
+    (docs/measured-settings.md). Its ``discount`` and ``seed`` are set per run from
+    :attr:`discount_horizon` and the run's seed."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_fit", "iterations_per_fit",
