@@ -58,6 +58,15 @@ def test_the_summary_table_takes_medians_and_counts_unsettled_seeds_as_worst():
     assert line == "| epsilon=0.1 | air | 3 | 3.00 | inf | 1 of 3 |"
 
 
+def test_the_summary_table_gives_each_setting_only_the_loads_it_was_evaluated_on():
+    rows = [{"status": "ok", "set.motor": '"a"', "optimality_ratio.air": 1.5,
+             "settled_fraction.air": 1.0},
+            {"status": "ok", "set.motor": '"b"', "optimality_ratio.nominal": 2.0,
+             "settled_fraction.nominal": 0.5}]
+    assert summary_table(rows)[2:] == ['| motor="a" | air | 1 | 1.50 | 1.50 | 1 of 1 |',
+                                       '| motor="b" | nominal | 1 | 2.00 | 2.00 | 0 of 1 |']
+
+
 def test_two_local_workers_and_ray_give_the_same_table(tmp_path):
     trials = [Trial("motor", MOTOR, seed, TINY) for seed in (0, 1)]
     one = run_trials(trials, tmp_path / "one")

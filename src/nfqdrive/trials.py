@@ -254,6 +254,8 @@ def summary_table(rows: list[dict[str, Any]]) -> list[str]:
     for setting in sorted({_setting(r) for r in done}):
         group = [r for r in done if _setting(r) == setting]
         for load in loads:
+            if not any(f"optimality_ratio.{load}" in r for r in group):
+                continue  # a setting evaluated on other loads (another motor's)
             ratios = [r.get(f"optimality_ratio.{load}") for r in group]
             ratios = [float("inf") if v is None else float(v) for v in ratios]
             settled = sum(r.get(f"settled_fraction.{load}") == 1.0 for r in group)

@@ -1,0 +1,114 @@
+"""Benchmark: the same recipe on every motor preset and load, over seeds: the motor x load table.
+
+Run: ``.venv/bin/python -m benchmarks.any_motor [--seeds 0:10] [--workers 2] [--out runs/any-motor]
+[--every-load] [--write]``
+
+Three ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
+transitions, the identification included; pooled: 1.5x that):
+
+1. every preset but the Tribot's, learned and evaluated on its ``nominal`` load
+   (``--every-load``: learned on each of its loads and evaluated on all);
+2. the Tribot's drive learned on each of ``air``, ``floor``, ``heavy``, evaluated on all three
+   (the off-diagonal cells: a controller used on a load it never saw);
+3. the Tribot's drive learned on the three loads pooled, evaluated on each and on the held-out
+   load between floor and heavy.
+
+Each sweep resumes from its folder under ``--out``, so a rerun only runs missing trials. Prints
+one Markdown table (per motor, load learned on and load evaluated on: the median and worst
+optimality ratio over the seeds, seeds settling every task, transitions); ``--write`` also puts
+it into README.md and docs/motors.md between their ``any-motor:begin``/``end`` markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from nfqdrive.plants.motors import preset_names
+from nfqdrive.trials import read_results
+
+NFQDRIVE = [sys.executable, "-m", "nfqdrive.cli"]
+TRIBOT = "tribot-re35"
+BEGIN, END = "<!-- any-motor:begin -->", "<!-- any-motor:end -->"
+
+
+def sweeps(every_load: bool) -> dict[str, list[str]]:
+    """Folder name -> the sweep's settings arguments."""
+    others = ",".join(name for name in preset_names() if name != TRIBOT)
+    presets = (["--grid", f"motor={others}", "--grid", "loads=free,nominal,heavy"]
+               if every_load else
+               ["--grid", f"motor={others}", "--set", "loads=nominal",
+                "--set", 'eval_loads=["nominal"]'])
+    return {"presets-every-load" if every_load else "presets-nominal": presets,
+            "tribot": ["--set", f"motor={TRIBOT}", "--grid", "loads=air,floor,heavy"],
+            "tribot-pooled": ["--set", f"motor={TRIBOT}", "--set", "loads=air+floor+heavy"]}
+
+
+def run_sweep(out: Path, settings: list[str], seeds: str, workers: int) -> None:
+    command = [*NFQDRIVE, "sweep", "--experiment", "motor", "--seeds", seeds, *settings,
+               "--workers", str(workers), "--out", str(out)]
+    print("$ nfqdrive " + " ".join(command[3:]), flush=True)
+    subprocess.run(command, check=True)
+
+
+def table(rows: list[dict]) -> list[str]:
+    """Per (motor, loads learned on, load evaluated on) over the finished seeds."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        motor = json.loads(row.get("set.motor", json.dumps(TRIBOT)))
+        learned = json.loads(row["set.loads"])
+        learned = "+".join(learned) if isinstance(learned, list) else learned
+        groups.setdefault((motor, learned), []).append(row)
+    lines = ["| motor | learned on | evaluated on | seeds | median ratio | worst ratio | "
+             "seeds settling every task | transitions |", "|---|---|---|---|---|---|---|---|"]
+    for (motor, learned), group in sorted(groups.items(), key=lambda g: (g[0][0] != TRIBOT,
+                                                                         g[0])):
+        loads = [k.split(".", 1)[1] for k in group[0] if k.startswith("optimality_ratio.")]
+        for load in sorted(loads, key=lambda name: (name != learned, name)):
+            ratios = sorted(float("inf") if r.get(f"optimality_ratio.{load}") is None
+                            else float(r[f"optimality_ratio.{load}"]) for r in group)
+            median = (ratios[(len(ratios) - 1) // 2] + ratios[len(ratios) // 2]) / 2
+            settled = sum(r.get(f"settled_fraction.{load}") == 1.0 for r in group)
+            transitions = sorted({int(r["transitions"]) for r in group})
+            span = "-".join(str(t) for t in dict.fromkeys((transitions[0], transitions[-1])))
+            lines.append(f"| {motor} | {learned} | {load} | {len(group)} | {median:.2f} | "
+                         f"{ratios[-1]:.2f} | {settled} of {len(group)} | {span} |")
+    return lines
+
+
+def write_block(path: Path, lines: list[str]) -> None:
+    text = path.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{path} has no {BEGIN} ... {END} block")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(head + BEGIN + "\n" + "\n".join(lines) + "\n" + END + tail)
+
+
+def main(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0:10")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("runs/any-motor"))
+    parser.add_argument("--every-load", action="store_true")
+    parser.add_argument("--write", action="store_true",
+                        help="write the table into README.md and docs/motors.md")
+    args = parser.parse_args(argv)
+    rows: list[dict] = []
+    for name, settings in sweeps(args.every_load).items():
+        run_sweep(args.out / name, settings, args.seeds, args.workers)
+        rows += read_results(args.out / name)
+    lines = table(rows)
+    print("\n".join(lines))
+    if args.write:
+        for path in (Path("README.md"), Path("docs/motors.md")):
+            write_block(path, lines)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
