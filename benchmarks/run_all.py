@@ -1,7 +1,8 @@
 """Run every benchmark one after the other (``make bench``); never in parallel: 2 cores.
 
 The runtime benchmark runs its full 10 000-cycle (5.5 min) measurement; pass
-``--quick`` for 1 500 cycles.
+``--quick`` for 1 500 cycles. The learning experiments that take longer (``own_motor``,
+``any_motor``, ``peers``, ``data_efficiency``) run on their own (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -9,7 +10,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-BENCHMARKS = ["bench_plant", "bench_robot", "bench_nfq", "bench_export", "bench_runtime"]
+BENCHMARKS = ["bench_plant", "bench_robot", "bench_nfq", "bench_batched", "bench_export",
+              "bench_drivers", "bench_runtime", "bench_sweep"]
 
 
 def main() -> int:

@@ -25,7 +25,7 @@ def test_collect_train_run_through_an_emulated_driver(tmp_path, protocol, spec):
         assert result.exit_code in (0, 3), result.output
         loaded = read_log(log)
         first = loaded.metadata["identification_cycles"]  # longer than the 2 x 15 budget:
-        assert len(loaded) == (first + sum(episode_lengths(2, 15, first))) * 3  # one episode
+        assert len(loaded) == (first + sum(episode_lengths(2 * 15, 15, first))) * 3  # one episode
         assert loaded.metadata["plant"]["class"] != "DCMotor"
         config = tmp_path / "recipe.json"
         config.write_text('{"nfq": {"epochs": 5, "hidden": [6, 5]}, "relabel_targets": 0}')

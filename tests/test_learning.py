@@ -198,10 +198,13 @@ def test_offline_training_runs_the_recipe_and_is_reproducible(tmp_path):
 
 
 def test_episode_lengths_fill_the_budget_after_the_identification():
-    assert episode_lengths(60, 100, 40) == [60] + [100] * 59  # 6 000 cycles in all
-    assert episode_lengths(60, 100, 200) == [100] * 58  # whole episodes of identification
-    assert episode_lengths(3, 20, 220) == [20]  # an identification over budget: one more
-    assert episode_lengths(2, 10, 0) == [10, 10]
+    assert episode_lengths(6000, 100, 40) == [60] + [100] * 59  # 6 000 cycles in all
+    assert episode_lengths(6000, 100, 200) == [100] * 58  # whole episodes of identification
+    assert episode_lengths(60, 20, 220) == [20]  # an identification over budget: one more
+    assert episode_lengths(20, 10, 0) == [10, 10]
+    # a slow drive's longer episodes: fewer, and a shorter last one keeps the budget
+    assert episode_lengths(6000, 110, 45) == [65] + [110] * 53 + [60]
+    assert 45 + sum(episode_lengths(6000, 110, 45)) == 6000
     with pytest.raises(ValueError, match="budget"):
         episode_lengths(0, 100, 40)
 

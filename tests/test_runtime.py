@@ -438,7 +438,7 @@ def test_collect_train_run_end_to_end_over_the_serial_sim_board(cli, tmp_path: P
         assert result.exit_code == 0, result.output
         again = read_log(log2)
         first = again.metadata["identification_cycles"]
-        assert len(again) == first + sum(episode_lengths(2, 10, first)) == first + 10
+        assert len(again) == first + sum(episode_lengths(2 * 10, 10, first)) == first + 10
         assert again.metadata["epsilon"] == 0.2
         assert again.metadata["policy"] == str(controller.resolve())
 

@@ -367,7 +367,7 @@ def collect(
                 log.update_metadata({"target_limit_rad_s": limit,
                                      "identification": ident.to_dict(),
                                      "identification_cycles": first})
-                lengths = episode_lengths(episodes, cycles, first)
+                lengths = episode_lengths(episodes * cycles, cycles, first)
                 targets = episode_targets(streams.targets, len(lengths), the_plant.n_motors,
                                           limit, recipe.low_target_share)
                 _, made = collect_episodes(

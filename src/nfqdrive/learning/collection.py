@@ -101,17 +101,22 @@ def schedule(targets: np.ndarray, cycles: int | Sequence[int]) -> np.ndarray:
     return np.repeat(np.asarray(targets, dtype=float), cycles, axis=0)
 
 
-def episode_lengths(budget: int, cycles: int, first: int) -> list[int]:
-    """The episodes' cycle counts after an identification of ``first`` cycles, within a budget
-    of ``budget`` episodes of ``cycles``: the identification counts in the budget and its last
-    episode is completed by a shorter one, so every run of a recipe holds budget * cycles
-    cycles (at least one whole episode follows the identification)."""
-    if budget < 1 or cycles < 1 or first < 0:
-        raise ValueError(f"need budget >= 1, cycles >= 1 and first >= 0, got {budget}, "
-                         f"{cycles}, {first}")
+def episode_lengths(total: int, cycles: int, first: int) -> list[int]:
+    """The episodes' cycle counts after an identification of ``first`` cycles, in a run of
+    ``total`` cycles in all: the identification counts in the budget, its last episode is
+    completed by a shorter one and a remainder makes a shorter last episode, so every run holds
+    exactly ``total`` cycles (at least one whole episode follows the identification, even when
+    the identification alone used the budget)."""
+    if total < 1 or cycles < 1 or first < 0:
+        raise ValueError(f"need a budget of total >= 1 cycles, cycles >= 1 and first >= 0, "
+                         f"got {total}, {cycles}, {first}")
     opened = math.ceil(first / cycles)
     short = opened * cycles - first
-    return [short] * (short > 0) + [cycles] * max(1, budget - opened)
+    left = total - opened * cycles
+    if left < cycles:
+        return [short] * (short > 0) + [cycles]
+    return [short] * (short > 0) + [cycles] * (left // cycles) + [left % cycles] * (
+        left % cycles > 0)
 
 
 def open_log(path: str | os.PathLike[str], task: SpeedTaskConfig, *, cycle_time: float,

@@ -97,7 +97,10 @@ class GrowingBatch:
         self.task = SpeedTask(recipe.learning_task(task))
         self.cycles = recipe.episode_cycles(cycle_time, ident.time_constant)
         self.first = ident.trajectory.decisions  # the identification opens the budget
-        self.lengths = collection.episode_lengths(recipe.episodes, self.cycles, self.first)
+        # the budget is the paper's episodes of episode_seconds; a slow drive's longer
+        # episodes are fewer, so the transitions stay within it
+        self.lengths = collection.episode_lengths(
+            recipe.episodes * recipe.episode_cycles(cycle_time), self.cycles, self.first)
         self.nfq_config = recipe.nfq_config(cycle_time, seed)
         self.limit = target_limit if target_limit is not None else (
             recipe.target_fraction * ident.reachable_speed)
@@ -227,8 +230,8 @@ def learn(
             None: the paper's actions and cost, the band the identification suggests
             (:meth:`Identification.band`: 5 rad/s on the Tribot's free wheel).
         recipe: How to learn (episodes, exploration, patterns, network). The identification
-            counts in its budget of ``episodes`` episodes: a run holds episodes x episode
-            cycles cycles in all.
+            counts in its budget of ``episodes`` episodes of ``episode_seconds``: a run
+            holds that many cycles in all, whatever the episodes' length for a slow drive.
         seed: Seeds every stream of the run (:class:`~nfqdrive.learning.collection.Streams`).
         target_limit: Training targets are drawn within +- this, rad/s; default:
             ``recipe.target_fraction`` of the identified reachable speed.

@@ -34,8 +34,9 @@ class Recipe:
     deviations). Times are in s, targets in rad/s at the wheel."""
 
     episodes: int = 60
-    """Episodes of interaction in the growing batch (the paper: 60 x 100 cycles = 6 000
-    transitions = 198 s)."""
+    """The interaction budget, in episodes of :attr:`episode_seconds` (the paper: 60 x 100
+    cycles = 6 000 transitions per motor = 198 s), the identification included; a slow drive's
+    longer episodes are fewer, so its budget in transitions is the same."""
     episode_seconds: float = 3.3
     """Length of an episode, s (the paper: 100 cycles of 33 ms); each holds one random target
     per motor. A slow drive gets longer episodes (:attr:`episode_time_constants`)."""
