@@ -16,7 +16,8 @@ transitions, the identification included; pooled: 1.5x that):
 Each sweep resumes from its folder under ``--out``, so a rerun only runs missing trials. Prints
 one Markdown table (per motor, load learned on and load evaluated on: the median and worst
 optimality ratio over the seeds, seeds settling every task, transitions); ``--write`` also puts
-it into README.md and docs/motors.md between their ``any-motor:begin``/``end`` markers.
+it into docs/motors.md, and the rows of each controller on the loads it learned on into
+README.md, between their ``any-motor:begin``/``end`` markers.
 """
 
 from __future__ import annotations
@@ -66,8 +67,11 @@ def table(rows: list[dict]) -> list[str]:
         groups.setdefault((motor, learned), []).append(row)
     lines = ["| motor | learned on | evaluated on | seeds | median ratio | worst ratio | "
              "seeds settling every task | transitions |", "|---|---|---|---|---|---|---|---|"]
-    for (motor, learned), group in sorted(groups.items(), key=lambda g: (g[0][0] != TRIBOT,
-                                                                         g[0])):
+    def order(item: tuple) -> tuple:
+        (motor, learned), _ = item
+        return motor != TRIBOT, motor, "+" in learned, learned
+
+    for (motor, learned), group in sorted(groups.items(), key=order):
         loads = [k.split(".", 1)[1] for k in group[0] if k.startswith("optimality_ratio.")]
         for load in sorted(loads, key=lambda name: (name != learned, name)):
             ratios = sorted(float("inf") if r.get(f"optimality_ratio.{load}") is None
@@ -79,6 +83,15 @@ def table(rows: list[dict]) -> list[str]:
             lines.append(f"| {motor} | {learned} | {load} | {len(group)} | {median:.2f} | "
                          f"{ratios[-1]:.2f} | {settled} of {len(group)} | {span} |")
     return lines
+
+
+def front_page(lines: list[str]) -> list[str]:
+    """The README's share of the table: each controller on the load(s) it learned on (the
+    pooled one on every load); the loads it never saw stay in docs/motors.md."""
+    def kept(line: str) -> bool:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        return cells[1] == cells[2] or "+" in cells[1]
+    return lines[:2] + [line for line in lines[2:] if kept(line)]
 
 
 def write_block(path: Path, lines: list[str]) -> None:
@@ -106,8 +119,8 @@ def main(argv: list[str]) -> None:
     lines = table(rows)
     print("\n".join(lines))
     if args.write:
-        for path in (Path("README.md"), Path("docs/motors.md")):
-            write_block(path, lines)
+        write_block(Path("docs/motors.md"), lines)
+        write_block(Path("README.md"), front_page(lines))
 
 
 if __name__ == "__main__":
