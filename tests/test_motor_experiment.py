@@ -94,3 +94,19 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
     assert metrics["trained_on"] == "air+floor+heavy"
     log = read_log(tmp_path / "transitions.parquet")
     assert set(log.column("motor")) == {0, 1, 2}  # one motor per load, one network
+
+
+def test_the_learning_curve_seeds_learned_in_a_second_process_equal_their_own_runs(tmp_path):
+    from nfqdrive.experiments.motor import MotorExperimentConfig, curve_scores
+    from nfqdrive.nfq import NFQConfig
+
+    recipe = Recipe(episodes=4, relabel_targets=1, average_last=2,
+                    nfq=NFQConfig(hidden=(6, 5), epochs=20))
+    config = MotorExperimentConfig(recipe=recipe, eval_tasks=2, curve_seeds=3,
+                                   eval_loads=("air",))
+    curve = run_motor_experiment(tmp_path, config)["learning_curve"]
+    alone = curve_scores(config, [0, 2], {})  # in this process, seed 0 not the main run's
+    for seed in (0, 2):
+        assert curve["optimality_ratio"][seed] == alone[seed]["optimality_ratio"]
+        assert curve["settled_fraction"][seed] == alone[seed]["settled_fraction"]
+    assert len(curve["optimality_ratio"]) == 3 and curve["transitions"] == alone[0]["transitions"]

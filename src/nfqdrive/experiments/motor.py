@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -146,6 +148,15 @@ def run_motor_experiment(
     plant = DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads))
     names = [ld.name for ld in s.loads]
 
+    others = None
+    if curve_seeds(config):
+        # the curve's other seeds learn in a second process meanwhile: the two cores each
+        # take one, and every run is the same as on its own
+        pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        others = pool.submit(curve_scores, config, curve_seeds(config))
+        pool.shutdown(wait=False)
+        say(f"learning curve seeds {', '.join(map(str, curve_seeds(config)))} in a second "
+            "process")
     say(f"learning on {config.motor}, load {'+'.join(names)}: {s.recipe.episodes} episodes")
     start = time.perf_counter()
     result = learn(plant, s.task, s.recipe, seed=config.seed,
@@ -201,7 +212,10 @@ def run_motor_experiment(
 
     if config.curve_seeds:
         say(f"learning curve over {config.curve_seeds} seeds")
-        curve = learning_curve(config, s, trained, say, main=result)
+        per_seed = curve_scores(config, [config.seed], {config.seed: result}) \
+            if config.seed < config.curve_seeds else {}
+        per_seed.update(others.result() if others is not None else {})
+        curve = learning_curve(config, per_seed)
         metrics["learning_curve"] = curve
         paths["curve"] = figures.plot_learning_curve(
             out_dir / "learning_curve.png", np.array(curve["transitions"]),
@@ -222,31 +236,45 @@ def _early_trace(result) -> dict[str, np.ndarray]:
             "delta_u": values[traj.actions[:, 0]]}
 
 
-def learning_curve(config: MotorExperimentConfig, s: Setup, trained: list[Bench],
-                   say: Callable[[str], None], main: LearningResult | None = None) -> dict:
-    """Optimality ratio on the trained loads' evaluation sets after every NFQ call, per seed
-    (seeds 0 .. curve_seeds-1). ``main``, the experiment's own run at ``config.seed``, stands
-    for that seed; the other seeds learn together, their NFQ calls batched
-    (:func:`~nfqdrive.learning.learn_many`)."""
-    seeds = [seed for seed in range(config.curve_seeds)
-             if main is None or seed != config.seed]
-    say(f"  seeds {', '.join(map(str, seeds))} in lockstep" if seeds else "  no further seed")
-    plants = [DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads)) for _ in seeds]
-    learned = dict(zip(seeds, learn_many(plants, s.task, s.recipe, seeds) if seeds else [],
-                       strict=True))
-    if main is not None and config.seed < config.curve_seeds:
-        learned[config.seed] = main
-    ratios, settled, transitions = [], [], None
-    for seed in range(config.curve_seeds):
-        result = learned[seed]
+def curve_seeds(config: MotorExperimentConfig, main: bool = True) -> list[int]:
+    """The learning curve's seeds that learn apart from the experiment's own run (all of
+    0 .. curve_seeds-1 when ``main`` is False)."""
+    return [seed for seed in range(config.curve_seeds) if not main or seed != config.seed]
+
+
+def curve_scores(config: MotorExperimentConfig, seeds: list[int],
+                 results: dict[int, LearningResult] | None = None) -> dict[int, dict]:
+    """Per seed: the optimality ratio and settled fraction on the trained loads' evaluation
+    sets after every NFQ call, and the transitions at each call. Seeds without a result in
+    ``results`` learn here, together, their NFQ calls batched
+    (:func:`~nfqdrive.learning.learn_many`). A plain function of picklable arguments, so it
+    can run in another process."""
+    s = setup(config)
+    trained = [bench(ld, config, s) for ld in s.loads]
+    results = dict(results or {})
+    todo = [seed for seed in seeds if seed not in results]
+    plants = [DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads)) for _ in todo]
+    if todo:
+        results.update(zip(todo, learn_many(plants, s.task, s.recipe, todo), strict=True))
+    out = {}
+    for seed in seeds:
+        result = results[seed]
         scores = [combine([b.score(NFQController(q, result.controller.task))[0]
                            for b in trained]) for _, q in result.snapshots]
-        ratios.append([sc["optimality_ratio"] for sc in scores])
-        settled.append([sc["settled_fraction"] for sc in scores])
-        transitions = [n for n, _ in result.snapshots]
+        out[seed] = {"optimality_ratio": [sc["optimality_ratio"] for sc in scores],
+                     "settled_fraction": [sc["settled_fraction"] for sc in scores],
+                     "transitions": [n for n, _ in result.snapshots]}
+    return out
+
+
+def learning_curve(config: MotorExperimentConfig, per_seed: dict[int, dict]) -> dict:
+    """The learning curve over seeds 0 .. curve_seeds-1 from :func:`curve_scores`' figures."""
+    seeds = range(config.curve_seeds)
+    ratios = [per_seed[seed]["optimality_ratio"] for seed in seeds]
+    settled = [per_seed[seed]["settled_fraction"] for seed in seeds]
     final = [r[-1] if r[-1] is not None else np.inf for r in ratios]
-    return {"transitions": transitions, "optimality_ratio": ratios, "settled_fraction": settled,
-            "final_median_ratio": float(np.median(final)),
+    return {"transitions": per_seed[seeds[-1]]["transitions"], "optimality_ratio": ratios,
+            "settled_fraction": settled, "final_median_ratio": float(np.median(final)),
             "final_settled_all": [sc[-1] == 1.0 for sc in settled]}
 
 
