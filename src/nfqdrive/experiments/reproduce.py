@@ -81,8 +81,16 @@ def results_table(motor: dict, pid: dict, robot: dict, timings: dict) -> str:
             rows.append(f"| §III controller under load `{load}` (never trained there) | NFQ | "
                         f"{fmt(m['optimality_ratio'])} | {fmt(m['settled_fraction'])} |")
     for name, label in (("pid_joint", "PID, one gain set for all loads"),
-                        ("pid_per_load", "PID, gains per load"), ("nfq", "NFQ (§III seed 0)")):
+                        ("pid_per_load", "PID, gains per load"),
+                        ("pid_identified", "PI tuned on a model identified per load"),
+                        ("pid_relay", "PI from a relay experiment per load"),
+                        ("nfq", "NFQ (§III seed 0)")):
+        if name not in pid["controllers"]:
+            continue
         m = pid["controllers"][name]
+        seconds = [m[ld].get("identification_seconds") for ld in pid["setup"]["loads"]]
+        if all(isinstance(v, int | float) for v in seconds):
+            label += f" ({' / '.join(f'{v:.0f}' for v in seconds)} s of data)"
         per = " / ".join(fmt(m[ld]["optimality_ratio"]) for ld in pid["setup"]["loads"])
         rows.append(f"| Fig. 9 task sets, {' / '.join(pid['setup']['loads'])} | {label} | {per} "
                     f"| {fmt(m['all']['settled_fraction'])} |")
