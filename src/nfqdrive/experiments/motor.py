@@ -148,15 +148,11 @@ def run_motor_experiment(
     plant = DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads))
     names = [ld.name for ld in s.loads]
 
-    others = None
-    if curve_seeds(config):
-        # the curve's other seeds learn in a second process meanwhile: the two cores each
-        # take one, and every run is the same as on its own
+    others, seeds = None, [seed for seed in range(config.curve_seeds) if seed != config.seed]
+    if seeds:  # the curve's other seeds learn in a second process meanwhile, as on their own
         pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-        others = pool.submit(curve_scores, config, curve_seeds(config))
+        others = pool.submit(curve_scores, config, seeds)
         pool.shutdown(wait=False)
-        say(f"learning curve seeds {', '.join(map(str, curve_seeds(config)))} in a second "
-            "process")
     say(f"learning on {config.motor}, load {'+'.join(names)}: {s.recipe.episodes} episodes")
     start = time.perf_counter()
     result = learn(plant, s.task, s.recipe, seed=config.seed,
@@ -212,11 +208,10 @@ def run_motor_experiment(
 
     if config.curve_seeds:
         say(f"learning curve over {config.curve_seeds} seeds")
-        per_seed = curve_scores(config, [config.seed], {config.seed: result}) \
-            if config.seed < config.curve_seeds else {}
-        per_seed.update(others.result() if others is not None else {})
-        curve = learning_curve(config, per_seed)
-        metrics["learning_curve"] = curve
+        per_seed = others.result() if others is not None else {}
+        if config.seed < config.curve_seeds:
+            per_seed.update(curve_scores(config, [config.seed], {config.seed: result}))
+        metrics["learning_curve"] = curve = learning_curve(config, per_seed)
         paths["curve"] = figures.plot_learning_curve(
             out_dir / "learning_curve.png", np.array(curve["transitions"]),
             np.array(curve["optimality_ratio"], dtype=float),
@@ -234,12 +229,6 @@ def _early_trace(result) -> dict[str, np.ndarray]:
     values = result.controller.task.action_values
     return {"speed": traj.speed[1:, 0], "target": traj.target[:, 0], "u": traj.u[:, 0],
             "delta_u": values[traj.actions[:, 0]]}
-
-
-def curve_seeds(config: MotorExperimentConfig, main: bool = True) -> list[int]:
-    """The learning curve's seeds that learn apart from the experiment's own run (all of
-    0 .. curve_seeds-1 when ``main`` is False)."""
-    return [seed for seed in range(config.curve_seeds) if not main or seed != config.seed]
 
 
 def curve_scores(config: MotorExperimentConfig, seeds: list[int],
@@ -269,11 +258,10 @@ def curve_scores(config: MotorExperimentConfig, seeds: list[int],
 
 def learning_curve(config: MotorExperimentConfig, per_seed: dict[int, dict]) -> dict:
     """The learning curve over seeds 0 .. curve_seeds-1 from :func:`curve_scores`' figures."""
-    seeds = range(config.curve_seeds)
-    ratios = [per_seed[seed]["optimality_ratio"] for seed in seeds]
-    settled = [per_seed[seed]["settled_fraction"] for seed in seeds]
+    ratios, settled = ([per_seed[seed][key] for seed in range(config.curve_seeds)]
+                       for key in ("optimality_ratio", "settled_fraction"))
     final = [r[-1] if r[-1] is not None else np.inf for r in ratios]
-    return {"transitions": per_seed[seeds[-1]]["transitions"], "optimality_ratio": ratios,
+    return {"transitions": per_seed[0]["transitions"], "optimality_ratio": ratios,
             "settled_fraction": settled, "final_median_ratio": float(np.median(final)),
             "final_settled_all": [sc[-1] == 1.0 for sc in settled]}
 
