@@ -29,7 +29,7 @@ import sys
 from pathlib import Path
 
 from nfqdrive.plants.motors import preset_names
-from nfqdrive.trials import read_results
+from nfqdrive.trials import read_results, seed_figures
 
 NFQDRIVE = [sys.executable, "-m", "nfqdrive.cli"]
 TRIBOT = "tribot-re35"
@@ -74,14 +74,11 @@ def table(rows: list[dict]) -> list[str]:
     for (motor, learned), group in sorted(groups.items(), key=order):
         loads = [k.split(".", 1)[1] for k in group[0] if k.startswith("optimality_ratio.")]
         for load in sorted(loads, key=lambda name: (name != learned, name)):
-            ratios = sorted(float("inf") if r.get(f"optimality_ratio.{load}") is None
-                            else float(r[f"optimality_ratio.{load}"]) for r in group)
-            median = (ratios[(len(ratios) - 1) // 2] + ratios[len(ratios) // 2]) / 2
-            settled = sum(r.get(f"settled_fraction.{load}") == 1.0 for r in group)
+            median, worst, settled = seed_figures(group, load)
             transitions = sorted({int(r["transitions"]) for r in group})
             span = "-".join(str(t) for t in dict.fromkeys((transitions[0], transitions[-1])))
             lines.append(f"| {motor} | {learned} | {load} | {len(group)} | {median:.2f} | "
-                         f"{ratios[-1]:.2f} | {settled} of {len(group)} | {span} |")
+                         f"{worst:.2f} | {settled} of {len(group)} | {span} |")
     return lines
 
 

@@ -256,14 +256,19 @@ def summary_table(rows: list[dict[str, Any]]) -> list[str]:
         for load in loads:
             if not any(f"optimality_ratio.{load}" in r for r in group):
                 continue  # a setting evaluated on other loads (another motor's)
-            ratios = [r.get(f"optimality_ratio.{load}") for r in group]
-            ratios = [float("inf") if v is None else float(v) for v in ratios]
-            settled = sum(r.get(f"settled_fraction.{load}") == 1.0 for r in group)
-            ordered = sorted(ratios)
-            median = (ordered[(len(ordered) - 1) // 2] + ordered[len(ordered) // 2]) / 2
+            median, worst, settled = seed_figures(group, load)
             lines.append(f"| {_short(setting)} | {load} | {len(group)} | {median:.2f} | "
-                         f"{ordered[-1]:.2f} | {settled} of {len(group)} |")
+                         f"{worst:.2f} | {settled} of {len(group)} |")
     return lines
+
+
+def seed_figures(group: list[dict[str, Any]], load: str) -> tuple[float, float, int]:
+    """Over the rows of one setting: the median and the worst optimality ratio on ``load`` (a
+    ratio of None, nothing settled, counts as infinite) and how many seeds settled every task."""
+    ordered = sorted(float("inf") if r.get(f"optimality_ratio.{load}") is None
+                     else float(r[f"optimality_ratio.{load}"]) for r in group)
+    median = (ordered[(len(ordered) - 1) // 2] + ordered[len(ordered) // 2]) / 2
+    return median, ordered[-1], sum(r.get(f"settled_fraction.{load}") == 1.0 for r in group)
 
 
 def _short(setting: str) -> str:

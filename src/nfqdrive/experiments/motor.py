@@ -210,7 +210,7 @@ def run_motor_experiment(
         say(f"learning curve over {config.curve_seeds} seeds")
         per_seed = others.result() if others is not None else {}
         if config.seed < config.curve_seeds:
-            per_seed.update(curve_scores(config, [config.seed], {config.seed: result}))
+            per_seed.update(curve_scores(config, [config.seed], {config.seed: result}, trained))
         metrics["learning_curve"] = curve = learning_curve(config, per_seed)
         paths["curve"] = figures.plot_learning_curve(
             out_dir / "learning_curve.png", np.array(curve["transitions"]),
@@ -231,15 +231,15 @@ def _early_trace(result) -> dict[str, np.ndarray]:
             "delta_u": values[traj.actions[:, 0]]}
 
 
-def curve_scores(config: MotorExperimentConfig, seeds: list[int],
-                 results: dict[int, LearningResult] | None = None) -> dict[int, dict]:
+def curve_scores(config: MotorExperimentConfig, seeds: list[int], results: dict[int,
+                 LearningResult] | None = None, trained: list[Bench] | None = None) -> dict:
     """Per seed: the optimality ratio and settled fraction on the trained loads' evaluation
     sets after every NFQ call, and the transitions at each call. Seeds without a result in
     ``results`` learn here, together, their NFQ calls batched
-    (:func:`~nfqdrive.learning.learn_many`). A plain function of picklable arguments, so it
-    can run in another process."""
+    (:func:`~nfqdrive.learning.learn_many`); ``trained``: the loads' benches, if built. Picklable
+    arguments, so it can run in another process."""
     s = setup(config)
-    trained = [bench(ld, config, s) for ld in s.loads]
+    trained = trained or [bench(ld, config, s) for ld in s.loads]
     results = dict(results or {})
     todo = [seed for seed in seeds if seed not in results]
     plants = [DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads)) for _ in todo]
