@@ -91,13 +91,14 @@ def front_page(lines: list[str]) -> list[str]:
     return lines[:2] + [line for line in lines[2:] if kept(line)]
 
 
-def write_block(path: Path, lines: list[str]) -> None:
+def write_block(path: Path, lines: list[str], begin: str = BEGIN, end: str = END) -> None:
+    """Replace what stands between the markers ``begin`` and ``end`` in ``path`` by ``lines``."""
     text = path.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{path} has no {BEGIN} ... {END} block")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(head + BEGIN + "\n" + "\n".join(lines) + "\n" + END + tail)
+    if begin not in text or end not in text:
+        raise SystemExit(f"{path} has no {begin} ... {end} block")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(head + begin + "\n" + "\n".join(lines) + "\n" + end + tail)
 
 
 def main(argv: list[str]) -> None:

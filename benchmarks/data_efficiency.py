@@ -39,7 +39,7 @@ from nfqdrive.evaluation.figures import pyplot, save
 from nfqdrive.evaluation.identification import ExperimentConfig, identified_pi
 from nfqdrive.evaluation.pid_tuning import TuningConfig, make_pid
 from nfqdrive.evaluation.relay import RelayConfig, relay_tune
-from nfqdrive.experiments.motor import MotorExperimentConfig, bench
+from nfqdrive.experiments.motor import MotorExperimentConfig, bench, setup
 from nfqdrive.experiments.pid import VARIANTS, tune_variant
 from nfqdrive.learning import Recipe, learn
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
@@ -224,8 +224,9 @@ def main(argv: list[str] | None = None) -> dict:
     path = args.out / "data_efficiency.json"
     previous = json.loads(path.read_text()) if path.exists() else {}
     results = {}
+    drive = setup(config)
     for load in args.loads.split(","):
-        b = bench(load, config, params)
+        b = bench(drive.params.load(load), config, drive)
         start = time.perf_counter()
         results[load] = {"identified": identified(load, b, budgets, task, params),
                          "relay": relay(load, b, task, params),

@@ -45,8 +45,8 @@ from nfqdrive.control.gym_env import SpeedControlEnv
 from nfqdrive.control.nfq_controller import NOMINAL_INPUT_SCALE
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.data import read_log
-from nfqdrive.experiments.motor import MotorExperimentConfig, bench
-from nfqdrive.learning import Recipe, Streams, learn, train
+from nfqdrive.experiments.motor import MotorExperimentConfig, bench, setup
+from nfqdrive.learning import Recipe, Streams, learn, log_task, train
 from nfqdrive.learning.patterns import relabel
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
 from nfqdrive.plants.protocol import Reading
@@ -128,16 +128,18 @@ def nfq_with_log(load: str, path: Path, b, task: SpeedTaskConfig, params: MotorP
 
 
 def offline_patterns(path: Path, task: SpeedTaskConfig, seed: int):
-    """The log's transitions, their relabelled copies as NFQ fits them, and the log's target
-    range (rad/s)."""
+    """The log's transitions, their relabelled copies as NFQ fits them, and what its header
+    says training needs (:func:`nfqdrive.learning.log_task`: band, target range, input
+    magnitudes, as ``nfqdrive train`` reads them)."""
     loaded = read_log(path)
     recipe = Recipe()
-    limit = float(loaded.metadata["target_limit_rad_s"])
+    transitions = loaded.to_transitions()
+    header = log_task(loaded.metadata, transitions)
     learning_task = SpeedTask(recipe.learning_task(task))
-    patterns = relabel(loaded.to_transitions(), learning_task, recipe.relabel_targets,
+    patterns = relabel(transitions, learning_task, recipe.relabel_targets,
                        Streams.from_seed(seed).patterns,
-                       near_fraction=recipe.relabel_near_fraction, limit=limit)
-    return loaded.to_transitions(), patterns, limit
+                       near_fraction=recipe.relabel_near_fraction, limit=header.target_limit)
+    return transitions, patterns, header
 
 
 def d3rlpy_dqn(patterns, b, task: SpeedTaskConfig, steps: int, seed: int) -> dict:
@@ -172,11 +174,12 @@ def d3rlpy_dqn(patterns, b, task: SpeedTaskConfig, steps: int, seed: int) -> dic
             **score_of(b, controller)}
 
 
-def nfq_offline(transitions, b, task: SpeedTaskConfig, limit: float,
-                params: MotorParams, seed: int) -> dict:
+def nfq_offline(transitions, b, header, seed: int) -> dict:
+    """``nfqdrive train`` on the log: the recipe, the header's task and scaling."""
     start = time.perf_counter()
-    result = train(transitions, task, Recipe(), cycle_time=params.cycle_time,
-                   target_limit=limit, seed=seed)
+    result = train(transitions, header.task, Recipe(), cycle_time=header.cycle_time,
+                   target_limit=header.target_limit, seed=seed,
+                   input_magnitudes=header.input_magnitudes)
     return {"patterns": result.patterns,
             "wall_seconds": time.perf_counter() - start, **score_of(b, result.controller)}
 
@@ -235,6 +238,72 @@ def joined_table(peers: dict, efficiency: dict | None) -> list[str]:
     return lines
 
 
+def cell(runs: dict | None) -> str:
+    """'median ratio / median settled' over the seeds of ``runs`` ('-' when not run)."""
+    if not runs:
+        return "-"
+    ratios = [np.inf if r["optimality_ratio"] is None else r["optimality_ratio"]
+              for r in runs.values()]
+    return (f"{np.median(ratios):.2f} / "
+            f"{np.median([r['settled_fraction'] for r in runs.values()]):.2f}")
+
+
+def readme_table(peers: dict, efficiency: dict | None) -> list[str]:
+    """One row per controller, one column per load: the README's comparison at equal data."""
+    loads = list(peers)
+    e = efficiency or {}
+
+    def from_efficiency(get) -> list[str]:
+        cells = []
+        for load in loads:
+            try:
+                ratio, settled = get(e[load])
+                cells.append(f"{ratio:.2f} / {settled:.2f}")
+            except (KeyError, IndexError, ValueError):
+                cells.append("-")
+        return cells
+
+    def identified(seconds: float):
+        def get(entry: dict):
+            ident = entry["identified"]
+            k = ident["seconds"].index(seconds)
+            return (float(np.median(ident["model_tuned"][k])),
+                    float(np.median(ident["model_tuned_settled"][k])))
+        return get
+
+    nfq = next(iter(next(iter(peers.values()))["nfq"].values()))
+    seeds = len(next(iter(peers.values()))["nfq"])
+    rows = [(f"NFQ, growing batch ({seeds} seeds)",
+             f"{nfq['transitions']} transitions, {nfq['interaction_seconds']:.0f} s",
+             [cell(peers[ld].get("nfq")) for ld in loads]),
+            ("NFQ offline on the same log (`nfqdrive train`)", "the same transitions",
+             [cell(peers[ld].get("nfq_offline")) for ld in loads])]
+    for seconds in (3.0, 10.0):
+        rows.append(("PI tuned on a model identified from a step test (3 experiments)",
+                     f"{seconds:g} s", from_efficiency(identified(seconds))))
+    relay_seconds = e.get(loads[0], {}).get("relay", {}).get("seconds")
+    rows.append(("PI from a relay experiment (Z-N)",
+                 "-" if relay_seconds is None else f"{relay_seconds:.0f} s", from_efficiency(
+        lambda entry: (entry["relay"]["ratio"], entry["relay"]["settled_fraction"]))))
+    rows.append(("PID tuned on the simulator, gains per load", "the simulator, no data cost",
+                 from_efficiency(lambda entry: (entry["simulator_pid"]["ratio"],
+                                                entry["simulator_pid"]["settled_fraction"]))))
+    for key in sorted((k for k in peers[loads[0]] if k.startswith("sb3_dqn_")),
+                      key=lambda k: int(k.rsplit("_", 1)[1])):
+        run = next(iter(peers[loads[0]][key].values()))
+        rows.append(("Stable-Baselines3 DQN, online",
+                     f"{run['steps']} steps, {run['interaction_seconds']:.0f} s",
+                     [cell(peers[ld].get(key)) for ld in loads]))
+    for key in (k for k in peers[loads[0]] if k.startswith("d3rlpy_dqn_")):
+        rows.append((f"d3rlpy DQN, offline on NFQ's log ({key.rsplit('_', 1)[1]} gradient "
+                     "steps)", "the same transitions",
+                     [cell(peers[ld].get(key)) for ld in loads]))
+    lines = ["| controller | data | " + " | ".join(f"`{ld}`" for ld in loads) + " |",
+             "|---|---|" + "---|" * len(loads)]
+    lines += [f"| {name} | {data} | " + " | ".join(cells) + " |" for name, data, cells in rows]
+    return lines
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/baselines"))
@@ -246,9 +315,12 @@ def main(argv: list[str] | None = None) -> dict:
                         help="a smoke run: 2 000 SB3 steps, 500 offline steps, one load")
     parser.add_argument("--table", action="store_true",
                         help="only print the table of DIR/peers.json (and data_efficiency.json)")
+    parser.add_argument("--write", action="store_true",
+                        help="also write the one-table comparison into README.md")
     args = parser.parse_args(argv)
     if args.table:
-        return print_table(args.out, json.loads((args.out / "peers.json").read_text()))
+        return print_table(args.out, json.loads((args.out / "peers.json").read_text()),
+                           args.write)
     import torch
 
     # one thread: the small networks gain nothing from two, and lose much on a shared machine
@@ -277,29 +349,34 @@ def main(argv: list[str] | None = None) -> dict:
             path.write_text(json.dumps(results, indent=2))
         return runs[str(seed)]
 
+    drive = setup(config)
     for load in loads:
-        b = bench(load, config, params)
+        b = bench(drive.params.load(load), config, drive)
         for seed in seeds:
             log = args.out / f"nfq_{load}_seed{seed}.parquet"
             if not log.exists():
                 results.get(load, {}).get("nfq", {}).pop(str(seed), None)
             run_once(load, "nfq", seed, nfq_with_log, load, log, b, task, params, seed)
-            transitions, patterns, limit = offline_patterns(log, task, seed)
+            transitions, patterns, header = offline_patterns(log, task, seed)
             if has_d3rlpy:
                 run_once(load, f"d3rlpy_dqn_{offline_steps}", seed, d3rlpy_dqn, patterns, b,
                          task, offline_steps, seed)
             if not args.quick:
-                run_once(load, "nfq_offline", seed, nfq_offline, transitions, b, task, limit,
-                         params, seed)
+                run_once(load, "nfq_offline", seed, nfq_offline, transitions, b, header, seed)
             for n in steps:
                 run_once(load, f"sb3_dqn_{n}", seed, sb3_dqn, load, n, b, task, params, seed)
-    return print_table(args.out, results)
+    return print_table(args.out, results, args.write)
 
 
-def print_table(out: Path, results: dict) -> dict:
+def print_table(out: Path, results: dict, write: bool = False) -> dict:
     efficiency_path = out / "data_efficiency.json"
     efficiency = json.loads(efficiency_path.read_text()) if efficiency_path.exists() else None
     print("\n".join(joined_table(results, efficiency)))
+    if write:
+        from benchmarks.any_motor import write_block
+
+        write_block(Path("README.md"), readme_table(results, efficiency),
+                    "<!-- peers:begin -->", "<!-- peers:end -->")
     return results
 
 

@@ -6,7 +6,12 @@ import pytest
 from nfqdrive import episodes
 from nfqdrive.control.task import SpeedTask
 from nfqdrive.evaluation.tasks import SteadyStateMap
-from nfqdrive.learning.identify import IdentificationIncomplete, identify
+from nfqdrive.learning.identify import (
+    NOISE_BANDS,
+    IdentificationIncomplete,
+    default_band,
+    identify,
+)
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
 from nfqdrive.plants.motors import load_motor
 from nfqdrive.plants.motors.measure import step_time_constant
@@ -84,3 +89,22 @@ def test_a_run_that_ends_early_says_so_with_what_it_did():
         identify(Stops(), SpeedTask(), short)
     assert info.value.trajectory.decisions == 7
     np.testing.assert_allclose(info.value.trajectory.u[:4, 0], [0.3, 0.6, 0.9, 1.0])
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.3, 1.0])
+def test_it_measures_the_speed_readings_noise(noise):
+    # pooled over eight motors: the estimate's own spread is well inside the tolerance
+    params = MotorParams(speed_noise=noise, encoder_counts=0)
+    ident = identify(DCMotor(params, n_motors=8, load="floor"), SpeedTask(), seed=2)
+    # abs: a settled level still creeps a little
+    assert ident.speed_noise == pytest.approx(noise, rel=0.35, abs=0.05)
+    assert ident.to_dict()["speed_noise_rad_s"] == ident.speed_noise
+
+
+def test_the_default_band_keeps_clear_of_the_noise():
+    assert default_band(120.8, 0.3) == 5.0  # the paper's band on the Tribot's free wheel
+    assert default_band(33.0, 0.0) == 1.4  # reachable speed / 24
+    assert default_band(33.0, 0.3) == pytest.approx(NOISE_BANDS * 0.3)
+    assert default_band(0.5, 0.0) == 0.1
+    noisy = identify(DCMotor(MotorParams(speed_noise=2.0), load="floor"), SpeedTask(), seed=0)
+    assert noisy.band() == default_band(noisy.reachable_speed, noisy.speed_noise) > 5.0

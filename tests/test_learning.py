@@ -25,7 +25,7 @@ from nfqdrive.learning.collection import (
 )
 from nfqdrive.learning.growing_batch import learn_many
 from nfqdrive.learning.patterns import relabel, start_network
-from nfqdrive.nfq import NFQConfig
+from nfqdrive.nfq import NFQConfig, Transitions
 from nfqdrive.plants.dc_motor import DCMotor
 from user_plants import FirstOrderMotor
 
@@ -255,3 +255,22 @@ def test_collect_then_train_matches_the_growing_batch_on_the_same_budget(tmp_pat
                                           grown.controller.task))[0]["optimality_ratio"]
     assert offline < 0.5 * untrained
     assert offline <= 1.1 * online, (offline, online)  # at this budget: 1.6 against 9.6
+
+
+def test_a_logs_header_gives_train_the_band_the_run_controlled_to():
+    from nfqdrive.learning import log_task
+
+    rows = Transitions([[0.1, 0.0, 1.0, 1.0], [0.0, 0.2, -0.5, 0.0]], [0, 1], [0.0, 0.01],
+                       np.ones((2, 4)), [False, False])
+    header = {"task": SpeedTaskConfig(band=5.0).to_dict(), "cycle_time_s": 0.02,
+              "target_limit_rad_s": 80.0,
+              "identification": {"band_rad_s": 3.3, "reachable_speed_rad_s": 96.0,
+                                 "current_range_a": 4.0}}
+    assert log_task(header, rows).task.band == 3.3  # the identification's suggestion
+    assert log_task({**header, "band_rad_s": 4.0}, rows).task.band == 4.0  # what it ran with
+    assert log_task({**header, "band_rad_s": 4.0}, rows, band=2.0).task.band == 2.0
+    read = log_task(header, rows)
+    assert (read.cycle_time, read.target_limit) == (0.02, 80.0)
+    np.testing.assert_allclose(read.input_magnitudes[[0, 2]], [2.0, 40.0])
+    bare = log_task({}, rows)  # a log from elsewhere: the paper's task, the data's span
+    assert bare.task.band == 5.0 and bare.input_magnitudes is None and bare.target_limit == 2.0

@@ -53,7 +53,8 @@ MaxTargetOpt = Annotated[float | None, typer.Option(
     "recipe's share of the reachable speed the identification measures).")]
 BandOpt = Annotated[float | None, typer.Option(
     "--band", help="The task's tolerance, rad/s (default: the identified reachable speed / "
-    "24, the paper's 5 rad/s on the Tribot's free wheel).")]
+    "24, at least 6 x the identified speed noise: the paper's 5 rad/s on the Tribot's free "
+    "wheel).")]
 
 
 def register(app: typer.Typer) -> None:
@@ -365,6 +366,7 @@ def collect(
                     controller = SteeringDriver(SpeedTaskConfig(band=ident.band()),
                                                 rng=streams.exploration, epsilon=epsilon)
                 log.update_metadata({"target_limit_rad_s": limit,
+                                     "band_rad_s": band if band is not None else ident.band(),
                                      "identification": ident.to_dict(),
                                      "identification_cycles": first})
                 lengths = episode_lengths(episodes * cycles, cycles, first)
@@ -522,7 +524,7 @@ def train(
     out: Annotated[Path, typer.Option("--out", help="Controller file to write (.npz).")],
     iterations: Annotated[int | None, typer.Option("--iterations", min=1, help="NFQ "
                                                    "iterations (default: the recipe's "
-                                                   "offline_iterations, the paper's 30).")]
+                                                   "offline_iterations, 60).")]
     = None,
     config: ConfigOpt = None,
     band: BandOpt = None,
@@ -531,14 +533,14 @@ def train(
 ) -> None:
     """Learn a speed controller with NFQ from a transition log, with the learning recipe (the
     one `nfqdrive motor` uses): the actions dU, cycle time and target range come from the
-    log's header; the band is --band, else the one the log's identification suggests, else the
-    log's task's. Writes the controller file (network, scaling, task)."""
+    log's header; the band is --band, else the one the logged run controlled to, else the one
+    the log's identification suggests, else the log's task's. Writes the controller file
+    (network, scaling, task)."""
     from nfqdrive.control.nfq_controller import NFQController
-    from nfqdrive.control.task import SpeedTaskConfig
     from nfqdrive.data import read_log
     from nfqdrive.learning import PAPER_CYCLE_TIME
     from nfqdrive.learning import train as train_controller
-    from nfqdrive.learning.identify import nominal_magnitudes
+    from nfqdrive.learning.offline import log_task
 
     out_file(out)
     _check_band(band)
@@ -546,24 +548,11 @@ def train(
     try:
         log = read_log(log_path)
         transitions = log.to_transitions()
-        meta = log.metadata
-        task = SpeedTaskConfig.from_dict(meta["task"]) if "task" in meta else SpeedTaskConfig()
+        header = log_task(log.metadata, transitions, band)
     except (FileNotFoundError, KeyError, TypeError, ValueError) as exc:
         raise fail(f"cannot train on {log_path}: {exc}") from None
-    check_log(log_path, log, transitions, task)
-    cycle = float(meta.get("cycle_time_s", PAPER_CYCLE_TIME))
-    limit = meta.get("target_limit_rad_s") or None
-    if limit is None:  # no range in the header (an interrupted log): the data's own span
-        limit = float(np.abs(transitions.states[:, 2] + transitions.states[:, 3]).max())
-    identified = meta.get("identification") or {}
-    suggested = identified.get("band_rad_s")
-    magnitudes = None  # without an identification: from the data (patterns.data_magnitudes)
-    if {"reachable_speed_rad_s", "current_range_a"} <= identified.keys():
-        magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
-                                        identified["current_range_a"])
-    chosen = band if band is not None else suggested
-    if chosen is not None:
-        task = SpeedTaskConfig.from_dict({**task.to_dict(), "band": float(chosen)})
+    check_log(log_path, log, transitions, header.task)
+    task, cycle, limit = header.task, header.cycle_time, header.target_limit
     if not quiet:
         typer.echo(f"training on {len(transitions)} transitions ({cycle * 1e3:g} ms cycles"
                    + ("" if math.isclose(cycle, PAPER_CYCLE_TIME) else
@@ -574,8 +563,8 @@ def train(
     start = time.perf_counter()
     try:
         result = train_controller(transitions, task, recipe, cycle_time=cycle,
-                                  target_limit=float(limit), seed=seed, iterations=iterations,
-                                  input_magnitudes=magnitudes,
+                                  target_limit=limit, seed=seed, iterations=iterations,
+                                  input_magnitudes=header.input_magnitudes,
                                   progress=None if quiet else (
                                       lambda k, n: typer.echo(f"iteration {k}/{n}")))
     except ValueError as exc:

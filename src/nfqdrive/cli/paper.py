@@ -56,8 +56,8 @@ def motor(
         "episodes on all, 1.5x the single-load budget, also scored on a held-out load); the "
         "preset's loads, e.g. air, floor, heavy for the Tribot.")] = "",
     band: Annotated[float | None, typer.Option(
-        "--band", help="The band, rad/s (default: the drive's free reachable speed / 24: "
-        "5 rad/s on the Tribot).")] = None,
+        "--band", help="The band, rad/s (default: the drive's free reachable speed / 24, at "
+        "least 6 x its speed noise: 5 rad/s on the Tribot).")] = None,
     config: ConfigOpt = None,
     curve_seeds: Annotated[
         int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")

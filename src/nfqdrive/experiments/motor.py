@@ -23,7 +23,7 @@ from nfqdrive.evaluation.rollout import rollout
 from nfqdrive.evaluation.tasks import SteadyStateMap, sequence_task
 from nfqdrive.experiments.reporting import fmt, write_results
 from nfqdrive.learning import LearningResult, Recipe, learn, learn_many
-from nfqdrive.learning.identify import BAND_SHARE
+from nfqdrive.learning.identify import default_band
 from nfqdrive.plants.dc_motor import DCMotor, LoadCondition, MotorParams, resolve_load
 from nfqdrive.plants.motors import load_motor
 
@@ -40,8 +40,8 @@ class MotorExperimentConfig:
     motor: str = "tribot-re35"
     """The drive: a motor preset (``nfqdrive.plants.motors.preset_names``) or a motor file."""
     band: float | None = None
-    """The task's band, rad/s; None: the drive's reachable speed without load / 24 (the
-    paper's 5 rad/s on the Tribot)."""
+    """The task's band, rad/s; None: ``learning.identify.default_band`` of the drive's free
+    reachable speed and its speed noise (the paper's 5 rad/s on the Tribot)."""
     loads: tuple[str, ...] = ("air",)
     """Load conditions learned on (the paper: the free motor). Several: one motor per load
     learns one network from episodes on all of them (pooled)."""
@@ -98,7 +98,7 @@ def setup(config: MotorExperimentConfig) -> Setup:
     loads = tuple(params.load(name) for name in config.loads)
     if config.band is None:
         reach = SteadyStateMap(DCMotor(params).drive_models()[0]).reachable_speed
-        band = max(0.1, round(reach * BAND_SHARE, 1))
+        band = default_band(reach, params.speed_noise)
     else:
         band = config.band
     names = config.eval_loads if config.eval_loads is not None else params.load_names

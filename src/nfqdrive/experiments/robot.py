@@ -54,11 +54,11 @@ from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed
 REFERENCES_FILE = "references.json"
 #: Controllers of the comparison, in table order.
 CONTROLLER_NAMES = ("nfq_robot", "nfq_free_motor", "pid_joint")
-#: The learning recipe on the robot: the measured defaults, except where the robot measured
-#: otherwise (docs/measured-settings.md): 4 relabelled copies, none near, the paper's 10-10
-#: network, eq. (2) without in-band shaping, the newest Q-function alone.
+#: The recipe on the robot: the defaults, except where the robot measured otherwise
+#: (docs/measured-settings.md): 4 relabelled copies, none near, the paper's 10-10 network and
+#: 30 iterations, eq. (2) without in-band shaping, the newest Q-function alone.
 ROBOT_RECIPE = {"relabel_targets": 4, "relabel_near_fraction": 0.0, "inband_cost": 0.0,
-                "average_last": 1, "nfq": {"hidden": [10, 10]}}
+                "average_last": 1, "offline_iterations": 30, "nfq": {"hidden": [10, 10]}}
 
 
 @dataclass(frozen=True)

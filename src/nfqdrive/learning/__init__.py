@@ -3,13 +3,14 @@ offline training."""
 
 from nfqdrive.learning.collection import Streams, collect, episode_targets, in_process, open_log
 from nfqdrive.learning.growing_batch import GrowingBatch, LearningResult, learn, learn_many
-from nfqdrive.learning.offline import TrainingResult, train
+from nfqdrive.learning.offline import LogTask, TrainingResult, log_task, train
 from nfqdrive.learning.recipe import PAPER_CYCLE_TIME, Recipe
 
 __all__ = [
     "PAPER_CYCLE_TIME",
     "GrowingBatch",
     "LearningResult",
+    "LogTask",
     "Recipe",
     "Streams",
     "TrainingResult",
@@ -18,6 +19,7 @@ __all__ = [
     "in_process",
     "learn",
     "learn_many",
+    "log_task",
     "open_log",
     "train",
 ]

@@ -116,6 +116,7 @@ class GrowingBatch:
             log_path, self.task.config, cycle_time=cycle_time, target_limit=self.limit,
             episode_cycles=self.cycles, plant=(log_metadata or {}).get("plant", {}), mode="w",
             identification=ident.to_dict(), identification_cycles=self.first, seed=seed,
+            band_rad_s=self.task.config.band,
             **{k: v for k, v in (log_metadata or {}).items() if k != "plant"})
         if self.log is not None:
             collection.log_sink(self.log, first_cycle=0, episode_cycles=self.cycles)(measured, 0)

@@ -5,7 +5,8 @@ then over to -1 -- each level held until every motor's speed has settled (or a c
 readings: the reachable speed (the smaller steady |speed| at full duty either way, over the
 motors), the current range (the largest |current|, a full reversal included) and a time
 constant (the 63 % rise time of the step to +1, corrected for the integrating ramp and the
-cycle-mean reading). The steps move U only
+cycle-mean reading) and the speed reading's noise (from cycle-to-cycle changes while a level is
+held). The steps move U only
 by the task's integrating actions, so every cycle is an ordinary transition: the experiment's
 data join the learning data, and its plant time counts in the interaction budget.
 """
@@ -34,6 +35,10 @@ MAX_LEVEL_SECONDS = 10.0
 #: The paper's band of 5 rad/s on the Tribot's free wheel (120.8 rad/s): a band this fraction
 #: of a drive's reachable speed is as demanding on any drive.
 BAND_SHARE = 1.0 / 24.0
+#: ... but never narrower than this many standard deviations of the speed reading's noise: a
+#: band near the noise makes the learned controller chatter inside it and single noisy
+#: readings leave it (docs/motors.md).
+NOISE_BANDS = 6.0
 #: The network's nominal input magnitudes relative to what was identified: current over half
 #: the current range, speed and error over the reachable speed / 2.4 (the Tribot: 5 A, 50 rad/s).
 CURRENT_SHARE, SPEED_SHARE = 0.5, 1.0 / 2.4
@@ -72,6 +77,9 @@ class StepDriver:
         self.rise_end = 0
         self.decisions = 0
         self.settled = True
+        self.recent: list[np.ndarray] = []
+        self.noise_square_sum = 0.0
+        self.noise_count = 0
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
@@ -105,6 +113,7 @@ class StepDriver:
         self.held += 1
         if np.allclose(self.u, level):
             self.window.append(reading.speed)
+            self.recent = [*self.recent, np.asarray(reading.speed, dtype=float)][-2 * WINDOW:]
         if len(self.window) == WINDOW:
             self.means.append(np.mean(self.window, axis=0))
             self.window = []
@@ -116,8 +125,20 @@ class StepDriver:
             self.steady[level] = self.means[-1] if self.means else reading.speed
             if self.level_index == 0:
                 self.rise_end = self.decisions
+            if len(self.recent) >= 2:  # the settled windows' cycle-to-cycle changes
+                steps = np.diff(np.asarray(self.recent), axis=0)
+                self.noise_square_sum += float(np.sum(steps ** 2))
+                self.noise_count += steps.size
             self.level_index += 1
-            self.held, self.window, self.means = 0, [], []
+            self.held, self.window, self.means, self.recent = 0, [], [], []
+
+    def speed_noise(self) -> float:
+        """The speed reading's noise, rad/s: the standard deviation that makes the held
+        levels' cycle-to-cycle changes (two readings' noise each) as large as measured, for the
+        noisiest motor; 0 before a level was held."""
+        if self.noise_count == 0:
+            return 0.0
+        return math.sqrt(self.noise_square_sum / self.noise_count / 2.0)
 
 
 @dataclass(frozen=True)
@@ -133,6 +154,9 @@ class Identification:
             cycle reads as that.
         settled: Whether every level settled within the cap.
         trajectory: Everything the plant did during the experiment.
+        speed_noise: The speed reading's noise, rad/s (standard deviation, from the changes
+            between consecutive readings while a level was held, pooled over the motors; a
+            drive still creeping at the cap reads a little noisier than it is).
     """
 
     reachable_speed: float
@@ -140,6 +164,7 @@ class Identification:
     time_constant: float
     settled: bool
     trajectory: Trajectory
+    speed_noise: float = 0.0
 
     @property
     def seconds(self) -> float:
@@ -147,9 +172,9 @@ class Identification:
         return self.trajectory.decisions * self.trajectory.cycle_time
 
     def band(self) -> float:
-        """The default band for this drive, rad/s: its reachable speed / 24 to 0.1 rad/s (the
-        paper's 5 rad/s on the Tribot's free wheel)."""
-        return max(0.1, round(self.reachable_speed * BAND_SHARE, 1))
+        """The default band for this drive, rad/s (:func:`default_band` of what was
+        measured)."""
+        return default_band(self.reachable_speed, self.speed_noise)
 
     def input_magnitudes(self) -> np.ndarray:
         """Nominal network input magnitudes (I [A], U, E [rad/s], w [rad/s], dU) for this drive."""
@@ -176,7 +201,16 @@ class Identification:
         """JSON-able summary (units in the keys)."""
         return {"reachable_speed_rad_s": self.reachable_speed,
                 "current_range_a": self.current_range, "time_constant_s": self.time_constant,
-                "settled": self.settled, "seconds": self.seconds, "band_rad_s": self.band()}
+                "settled": self.settled, "seconds": self.seconds,
+                "speed_noise_rad_s": self.speed_noise, "band_rad_s": self.band()}
+
+
+def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
+    """The default band of a drive, rad/s, to 0.1 rad/s: its reachable speed (rad/s) / 24 --
+    the paper's 5 rad/s on the Tribot's free wheel -- but at least :data:`NOISE_BANDS` times
+    its speed reading's noise (rad/s, standard deviation), and at least 0.1 rad/s."""
+    return max(0.1, round(max(float(reachable_speed) * BAND_SHARE,
+                              NOISE_BANDS * float(speed_noise)), 1))
 
 
 def nominal_magnitudes(reachable_speed: float, current_range: float) -> np.ndarray:
@@ -208,7 +242,7 @@ def identify(plant: Plant, task: SpeedTask, collector=None, *, seed: int | None 
     current = float(np.nanmax(np.abs(trajectory.current)))
     rise = trajectory.segment(0, driver.rise_end)
     return Identification(reach, current, rise_time(rise, steady[LEVELS[0]]), driver.settled,
-                          trajectory)
+                          trajectory, driver.speed_noise())
 
 
 def rise_time(trajectory: Trajectory, final: np.ndarray) -> float:

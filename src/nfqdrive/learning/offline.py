@@ -3,8 +3,9 @@
 The recipe applies as in the growing batch: every recorded transition is re-costed under the
 recipe's task and joined by its relabelled copies; NFQ then runs ``offline_iterations``
 iterations in calls of ``iterations_per_fit``, warm-started from a random network whose input
-scaling follows the data (the identification's rule, :func:`~nfqdrive.learning.patterns.
-data_magnitudes`), and the controller averages the last ``average_last`` calls' Q-functions.
+scaling follows the log's identification (else the data, by the identification's rule:
+:func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose output starts silent, as the
+growing batch's does; the controller averages the last ``average_last`` calls' Q-functions.
 """
 
 from __future__ import annotations
@@ -18,9 +19,52 @@ import numpy as np
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.learning.collection import Streams
-from nfqdrive.learning.patterns import data_magnitudes, relabel, start_network
+from nfqdrive.learning.patterns import data_magnitudes, relabel, silent_copy, start_network
 from nfqdrive.learning.recipe import Recipe
 from nfqdrive.nfq import QFunction, Transitions
+
+
+@dataclass(frozen=True)
+class LogTask:
+    """What a transition log's header says training on it needs (:func:`log_task`)."""
+
+    task: SpeedTaskConfig
+    """The task its transitions were recorded with, the band replaced as chosen."""
+    cycle_time: float
+    """The cycle time the transitions were recorded at, s."""
+    target_limit: float
+    """Relabelled targets are drawn within +- this, rad/s (the collection's target range)."""
+    input_magnitudes: np.ndarray | None
+    """The network's nominal input magnitudes from the log's identification; None without
+    one (then :func:`train` takes them from the data)."""
+
+
+def log_task(metadata: dict, transitions: Transitions, band: float | None = None) -> LogTask:
+    """Read a log's header (``TransitionLog.metadata``) as ``train`` needs it: the task, the
+    cycle time (default the paper's 33 ms), the target range (an interrupted log without one:
+    the span of the speeds its targets reached) and the identification's input magnitudes.
+    The band is ``band`` (rad/s), else the one the run controlled to (the header's
+    ``band_rad_s``: ``--band``, or the identification's suggestion), else the one the log's
+    identification suggests, else the log's task's."""
+    from nfqdrive.learning.identify import nominal_magnitudes
+    from nfqdrive.learning.recipe import PAPER_CYCLE_TIME
+
+    task = (SpeedTaskConfig.from_dict(metadata["task"]) if "task" in metadata
+            else SpeedTaskConfig())
+    identified = metadata.get("identification") or {}
+    chosen = band if band is not None else metadata.get("band_rad_s",
+                                                        identified.get("band_rad_s"))
+    if chosen is not None:
+        task = SpeedTaskConfig.from_dict({**task.to_dict(), "band": float(chosen)})
+    limit = metadata.get("target_limit_rad_s") or None
+    if limit is None:
+        limit = float(np.abs(transitions.states[:, 2] + transitions.states[:, 3]).max())
+    magnitudes = None
+    if {"reachable_speed_rad_s", "current_range_a"} <= identified.keys():
+        magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
+                                        identified["current_range_a"])
+    return LogTask(task, float(metadata.get("cycle_time_s", PAPER_CYCLE_TIME)), float(limit),
+                   magnitudes)
 
 
 @dataclass
@@ -83,7 +127,10 @@ def train(
     config = recipe.nfq_config(cycle_time, seed)
     magnitudes = (data_magnitudes(transitions) if input_magnitudes is None
                   else np.asarray(input_magnitudes, dtype=float))
-    q = start_network(learning_task, recipe, streams.network_seed, magnitudes)
+    # as in the growing batch, the first targets bootstrap from ~0, not from the random
+    # network's arbitrary outputs (~0.5, a bias that 30 iterations do not wash out)
+    q = silent_copy(start_network(learning_task, recipe, streams.network_seed, magnitudes),
+                    config.target_scale)
     newest: list[QFunction] = []
     snapshots: list[tuple[int, QFunction]] = []
     seconds = 0.0

@@ -51,8 +51,10 @@ class Recipe:
     """NFQ iterations per NFQ call, warm-started from the last Q-function (the 30 calls of a
     60-episode run add up to 60 iterations). Offline training runs its iterations in calls of
     this many too, so averaging works the same way."""
-    offline_iterations: int = 30
-    """NFQ iterations when training from a fixed log (the paper's section IV: 30)."""
+    offline_iterations: int = 60
+    """NFQ iterations when training from a fixed log: as many as the growing batch runs on the
+    paper's budget (30 calls of 2); the paper's section IV ran 30, too few for a discount
+    horizon of 20 cycles to reach the far states (docs/measured-settings.md)."""
     target_fraction: float = 0.82
     """Training targets are drawn within +- this fraction of the reachable speed (evaluation
     spans 0.9)."""
