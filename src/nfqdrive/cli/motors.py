@@ -528,7 +528,9 @@ def train(
     = None,
     config: ConfigOpt = None,
     band: BandOpt = None,
-    seed: SeedOpt = 0,
+    seed: Annotated[int | None, typer.Option(
+        "--seed", min=0, help="Seeds relabelling and the network (default: the log's seed, "
+        "as `learn` with that seed would draw them; else 0).")] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Learn a speed controller with NFQ from a transition log, with the learning recipe (the
@@ -552,6 +554,9 @@ def train(
     except (FileNotFoundError, KeyError, TypeError, ValueError) as exc:
         raise fail(f"cannot train on {log_path}: {exc}") from None
     check_log(log_path, log, transitions, header.task)
+    logged_seed = log.metadata.get("seed")
+    if seed is None:
+        seed = logged_seed if isinstance(logged_seed, int) and logged_seed >= 0 else 0
     task, cycle, limit = header.task, header.cycle_time, header.target_limit
     if not quiet:
         typer.echo(f"training on {len(transitions)} transitions ({cycle * 1e3:g} ms cycles"
