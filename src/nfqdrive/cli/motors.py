@@ -53,7 +53,7 @@ MaxTargetOpt = Annotated[float | None, typer.Option(
     "recipe's share of the reachable speed the identification measures).")]
 BandOpt = Annotated[float | None, typer.Option(
     "--band", help="The task's tolerance, rad/s (default: the identified reachable speed / "
-    "24, at least 6 x the identified speed noise: the paper's 5 rad/s on the Tribot's free "
+    "24, at least 8 x the identified speed noise: the paper's 5 rad/s on the Tribot's free "
     "wheel).")]
 
 

@@ -57,7 +57,7 @@ def motor(
         "preset's loads, e.g. air, floor, heavy for the Tribot.")] = "",
     band: Annotated[float | None, typer.Option(
         "--band", help="The band, rad/s (default: the drive's free reachable speed / 24, at "
-        "least 6 x its speed noise: 5 rad/s on the Tribot).")] = None,
+        "least 8 x its speed noise: 5 rad/s on the Tribot).")] = None,
     config: ConfigOpt = None,
     curve_seeds: Annotated[
         int, typer.Option(min=0, help="Seeds of the learning curve (0 skips it).")

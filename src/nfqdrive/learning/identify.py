@@ -38,7 +38,7 @@ BAND_SHARE = 1.0 / 24.0
 #: ... but never narrower than this many standard deviations of the speed reading's noise: a
 #: band near the noise makes the learned controller chatter inside it and single noisy
 #: readings leave it (docs/motors.md).
-NOISE_BANDS = 6.0
+NOISE_BANDS = 8.0
 #: The network's nominal input magnitudes relative to what was identified: current over half
 #: the current range, speed and error over the reachable speed / 2.4 (the Tribot: 5 A, 50 rad/s).
 CURRENT_SHARE, SPEED_SHARE = 0.5, 1.0 / 2.4
