@@ -274,3 +274,18 @@ def test_a_logs_header_gives_train_the_band_the_run_controlled_to():
     np.testing.assert_allclose(read.input_magnitudes[[0, 2]], [2.0, 40.0])
     bare = log_task({}, rows)  # a log from elsewhere: the paper's task, the data's span
     assert bare.task.band == 5.0 and bare.input_magnitudes is None and bare.target_limit == 2.0
+
+
+def test_offline_training_starts_silent_as_the_growing_batch_does():
+    # bootstrapping from the random network's outputs (~0.5) would put every first target
+    # near 0.95 * 0.5, while eq. (2) costs at most 0.01 per cycle
+    plant = DCMotor()
+    task = SpeedTask()
+    driver = RandomIntegratingController(task, rng=np.random.default_rng(3))
+    _, made = collect_episodes(plant, driver, task, episode_targets(
+        np.random.default_rng(4), 3, 1, 99.0), 50, seed=0)
+    recipe = TINY.with_overrides({"average_last": 1, "inband_cost": 0.0})
+    first = train(made.transitions, task.config, recipe, cycle_time=0.033, target_limit=99.0,
+                  seed=2, iterations=1)
+    q = first.controller.q(made.transitions.states)
+    assert np.abs(q).max() < 0.1, np.abs(q).max()
