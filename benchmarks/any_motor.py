@@ -28,12 +28,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from nfqdrive.experiments.reproduce import update_readme
 from nfqdrive.plants.motors import preset_names
 from nfqdrive.trials import read_results, seed_figures
 
 NFQDRIVE = [sys.executable, "-m", "nfqdrive.cli"]
 TRIBOT = "tribot-re35"
-BEGIN, END = "<!-- any-motor:begin -->", "<!-- any-motor:end -->"
 
 
 def sweeps(every_load: bool) -> dict[str, list[str]]:
@@ -91,16 +91,6 @@ def front_page(lines: list[str]) -> list[str]:
     return lines[:2] + [line for line in lines[2:] if kept(line)]
 
 
-def write_block(path: Path, lines: list[str], begin: str = BEGIN, end: str = END) -> None:
-    """Replace what stands between the markers ``begin`` and ``end`` in ``path`` by ``lines``."""
-    text = path.read_text()
-    if begin not in text or end not in text:
-        raise SystemExit(f"{path} has no {begin} ... {end} block")
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    path.write_text(head + begin + "\n" + "\n".join(lines) + "\n" + end + tail)
-
-
 def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0:10")
@@ -117,8 +107,8 @@ def main(argv: list[str]) -> None:
     lines = table(rows)
     print("\n".join(lines))
     if args.write:
-        write_block(Path("docs/motors.md"), lines)
-        write_block(Path("README.md"), front_page(lines))
+        update_readme(Path("docs/motors.md"), "\n".join(lines) + "\n", "any-motor")
+        update_readme(Path("README.md"), "\n".join(front_page(lines)) + "\n", "any-motor")
 
 
 if __name__ == "__main__":

@@ -373,10 +373,10 @@ def print_table(out: Path, results: dict, write: bool = False) -> dict:
     efficiency = json.loads(efficiency_path.read_text()) if efficiency_path.exists() else None
     print("\n".join(joined_table(results, efficiency)))
     if write:
-        from benchmarks.any_motor import write_block
+        from nfqdrive.experiments.reproduce import update_readme
 
-        write_block(Path("README.md"), readme_table(results, efficiency),
-                    "<!-- peers:begin -->", "<!-- peers:end -->")
+        update_readme(Path("README.md"), "\n".join(readme_table(results, efficiency)) + "\n",
+                      "peers")
     return results
 
 

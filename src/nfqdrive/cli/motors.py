@@ -366,7 +366,10 @@ def collect(
                     controller = SteeringDriver(SpeedTaskConfig(band=ident.band()),
                                                 rng=streams.exploration, epsilon=epsilon)
                 log.update_metadata({"target_limit_rad_s": limit,
-                                     "band_rad_s": band if band is not None else ident.band(),
+                                     # what the run controls to; random driving has none
+                                     "band_rad_s": controller.task.config.band
+                                     if policy != "random" else
+                                     band if band is not None else ident.band(),
                                      "identification": ident.to_dict(),
                                      "identification_cycles": first})
                 lengths = episode_lengths(episodes * cycles, cycles, first)

@@ -109,10 +109,10 @@ def results_table(motor: dict, pid: dict, robot: dict, timings: dict) -> str:
         f"an upper limit of its optimum). `make demo` wall time {timings['total']:.0f} s.", ""])
 
 
-def update_readme(readme: Path, table: str) -> None:
-    """Replace the README's block between the results markers with ``table``."""
+def update_readme(readme: Path, table: str, block: str = "results") -> None:
+    """Replace the block between ``readme``'s ``<!-- BLOCK:begin/end -->`` markers."""
     text = readme.read_text()
-    begin, end = "<!-- results:begin -->", "<!-- results:end -->"
+    begin, end = f"<!-- {block}:begin -->", f"<!-- {block}:end -->"
     if begin not in text or end not in text:
         raise ValueError(f"{readme} has no {begin} ... {end} block")
     head, rest = text.split(begin, 1)

@@ -14,6 +14,7 @@ data join the learning data, and its plant time counts in the interaction budget
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,7 +78,7 @@ class StepDriver:
         self.rise_end = 0
         self.decisions = 0
         self.settled = True
-        self.recent: list[np.ndarray] = []
+        self.recent: deque[np.ndarray] = deque(maxlen=2 * WINDOW)  # the last two windows
         self.noise_square_sum = 0.0
         self.noise_count = 0
         self.u = np.zeros(0)
@@ -113,7 +114,7 @@ class StepDriver:
         self.held += 1
         if np.allclose(self.u, level):
             self.window.append(reading.speed)
-            self.recent = [*self.recent, np.asarray(reading.speed, dtype=float)][-2 * WINDOW:]
+            self.recent.append(np.asarray(reading.speed, dtype=float))
         if len(self.window) == WINDOW:
             self.means.append(np.mean(self.window, axis=0))
             self.window = []
@@ -130,12 +131,13 @@ class StepDriver:
                 self.noise_square_sum += float(np.sum(steps ** 2))
                 self.noise_count += steps.size
             self.level_index += 1
-            self.held, self.window, self.means, self.recent = 0, [], [], []
+            self.held, self.window, self.means = 0, [], []
+            self.recent.clear()
 
     def speed_noise(self) -> float:
         """The speed reading's noise, rad/s: the standard deviation that makes the held
-        levels' cycle-to-cycle changes (two readings' noise each) as large as measured, for the
-        noisiest motor; 0 before a level was held."""
+        levels' cycle-to-cycle changes (two readings' noise each) as large as measured, pooled
+        over the motors; 0 before a level was held."""
         if self.noise_count == 0:
             return 0.0
         return math.sqrt(self.noise_square_sum / self.noise_count / 2.0)

@@ -52,9 +52,9 @@ class Recipe:
     60-episode run add up to 60 iterations). Offline training runs its iterations in calls of
     this many too, so averaging works the same way."""
     offline_iterations: int = 60
-    """NFQ iterations when training from a fixed log: as many as the growing batch runs on the
-    paper's budget (30 calls of 2); the paper's section IV ran 30, too few for a discount
-    horizon of 20 cycles to reach the far states (docs/measured-settings.md)."""
+    """NFQ iterations when training from a fixed log (from a silent network, as the growing
+    batch starts): as many as the growing batch runs on the paper's budget, 30 calls of 2 (the
+    paper's section IV ran 30; docs/measured-settings.md)."""
     target_fraction: float = 0.82
     """Training targets are drawn within +- this fraction of the reachable speed (evaluation
     spans 0.9)."""
