@@ -179,7 +179,8 @@ def nfq_offline(transitions, b, header, seed: int) -> dict:
     start = time.perf_counter()
     result = train(transitions, header.task, Recipe(), cycle_time=header.cycle_time,
                    target_limit=header.target_limit, seed=seed,
-                   input_magnitudes=header.input_magnitudes)
+                   input_magnitudes=header.input_magnitudes,
+                   time_constant=header.time_constant)
     return {"patterns": result.patterns,
             "wall_seconds": time.perf_counter() - start, **score_of(b, result.controller)}
 

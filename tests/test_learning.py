@@ -63,6 +63,20 @@ def test_horizons_are_stated_in_seconds_and_follow_the_cycle_time():
         recipe.discount(math.inf)
 
 
+def test_a_slow_drive_is_discounted_over_a_horizon_its_time_constant_sets():
+    recipe = Recipe()
+    fast = recipe.discount_horizon / recipe.discount_time_constants / 2
+    # a drive faster than the paper's horizon keeps the paper's discount
+    assert recipe.discount(0.033, fast) == pytest.approx(0.95, abs=1e-12)
+    slow = 0.55  # s: the Tribot's wheel on the floor
+    assert recipe.horizon(slow) == pytest.approx(recipe.discount_time_constants * slow)
+    assert recipe.nfq_config(0.033, 0, slow).discount == pytest.approx(
+        math.exp(-0.033 / (recipe.discount_time_constants * slow)))
+    assert recipe.discount(0.033, slow) > 0.95
+    with pytest.raises(ValueError, match="discount_time_constants"):
+        Recipe(discount_time_constants=0.0)
+
+
 def test_streams_are_independent_and_reproducible():
     a, b = Streams.from_seed(4), Streams.from_seed(4)
     assert a.plant_seed == b.plant_seed
@@ -265,15 +279,16 @@ def test_a_logs_header_gives_train_the_band_the_run_controlled_to():
     header = {"task": SpeedTaskConfig(band=5.0).to_dict(), "cycle_time_s": 0.02,
               "target_limit_rad_s": 80.0,
               "identification": {"band_rad_s": 3.3, "reachable_speed_rad_s": 96.0,
-                                 "current_range_a": 4.0}}
+                                 "current_range_a": 4.0, "time_constant_s": 0.5}}
     assert log_task(header, rows).task.band == 3.3  # the identification's suggestion
     assert log_task({**header, "band_rad_s": 4.0}, rows).task.band == 4.0  # what it ran with
     assert log_task({**header, "band_rad_s": 4.0}, rows, band=2.0).task.band == 2.0
     read = log_task(header, rows)
-    assert (read.cycle_time, read.target_limit) == (0.02, 80.0)
+    assert (read.cycle_time, read.target_limit, read.time_constant) == (0.02, 80.0, 0.5)
     np.testing.assert_allclose(read.input_magnitudes[[0, 2]], [2.0, 40.0])
     bare = log_task({}, rows)  # a log from elsewhere: the paper's task, the data's span
     assert bare.task.band == 5.0 and bare.input_magnitudes is None and bare.target_limit == 2.0
+    assert bare.time_constant == 0.0
 
 
 def test_offline_training_starts_silent_as_the_growing_batch_does():

@@ -566,13 +566,15 @@ def train(
                    + ("" if math.isclose(cycle, PAPER_CYCLE_TIME) else
                       f", not the paper's {PAPER_CYCLE_TIME * 1e3:g} ms: the recipe's "
                       "horizons are in seconds and scale with it")
-                   + f"): {recipe.describe(cycle)}; relabelled targets within +-{limit:.1f} "
+                   + f"): {recipe.describe(cycle, header.time_constant)}; relabelled "
+                   f"targets within +-{limit:.1f} "
                    "rad/s")
     start = time.perf_counter()
     try:
         result = train_controller(transitions, task, recipe, cycle_time=cycle,
                                   target_limit=limit, seed=seed, iterations=iterations,
                                   input_magnitudes=header.input_magnitudes,
+                                  time_constant=header.time_constant,
                                   progress=None if quiet else (
                                       lambda k, n: typer.echo(f"iteration {k}/{n}")))
     except ValueError as exc:

@@ -101,7 +101,7 @@ class GrowingBatch:
         # episodes are fewer, so the transitions stay within it
         self.lengths = collection.episode_lengths(
             recipe.episodes * recipe.episode_cycles(cycle_time), self.cycles, self.first)
-        self.nfq_config = recipe.nfq_config(cycle_time, seed)
+        self.nfq_config = recipe.nfq_config(cycle_time, seed, ident.time_constant)
         self.limit = target_limit if target_limit is not None else (
             recipe.target_fraction * ident.reachable_speed)
         self.targets = collection.episode_targets(streams.targets, len(self.lengths),

@@ -37,12 +37,16 @@ class LogTask:
     input_magnitudes: np.ndarray | None
     """The network's nominal input magnitudes from the log's identification; None without
     one (then :func:`train` takes them from the data)."""
+    time_constant: float = 0.0
+    """The drive's time constant from the log's identification, s (sets a slow drive's
+    discount); 0 without one."""
 
 
 def log_task(metadata: dict, transitions: Transitions, band: float | None = None) -> LogTask:
     """Read a log's header (``TransitionLog.metadata``) as ``train`` needs it: the task, the
     cycle time (default the paper's 33 ms), the target range (an interrupted log without one:
-    the span of the speeds its targets reached) and the identification's input magnitudes.
+    the span of the speeds its targets reached) and the identification's input magnitudes and
+    time constant.
     The band is ``band`` (rad/s), else the one the run controlled to (the header's
     ``band_rad_s``: ``--band``, or the identification's suggestion), else the one the log's
     identification suggests, else the log's task's."""
@@ -64,7 +68,7 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
         magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
                                         identified["current_range_a"])
     return LogTask(task, float(metadata.get("cycle_time_s", PAPER_CYCLE_TIME)), float(limit),
-                   magnitudes)
+                   magnitudes, float(identified.get("time_constant_s") or 0.0))
 
 
 @dataclass
@@ -91,6 +95,7 @@ def train(
     seed: int = 0,
     iterations: int | None = None,
     input_magnitudes: np.ndarray | None = None,
+    time_constant: float = 0.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> TrainingResult:
     """Learn a controller from recorded transitions with the recipe.
@@ -107,6 +112,8 @@ def train(
         iterations: NFQ iterations (default ``recipe.offline_iterations``).
         input_magnitudes: The network's nominal input magnitudes (I [A], U, E [rad/s],
             w [rad/s], dU); default: from the data.
+        time_constant: The drive's identified time constant, s (a slow drive's discount is
+            longer: :meth:`Recipe.horizon`); 0: the recipe's ``discount_horizon``.
         progress: Called as ``progress(iterations_done, iterations)`` after every call.
     """
     from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
@@ -124,7 +131,7 @@ def train(
                          f"{learning_task.n_actions} actions")
     patterns = relabel(transitions, learning_task, recipe.relabel_targets, streams.patterns,
                        near_fraction=recipe.relabel_near_fraction, limit=target_limit)
-    config = recipe.nfq_config(cycle_time, seed)
+    config = recipe.nfq_config(cycle_time, seed, time_constant)
     magnitudes = (data_magnitudes(transitions) if input_magnitudes is None
                   else np.asarray(input_magnitudes, dtype=float))
     # as in the growing batch, the first targets bootstrap from ~0, not from the random

@@ -76,7 +76,13 @@ class Recipe:
     collection acts on the newest. 1 = the newest alone (the paper)."""
     discount_horizon: float = PAPER_CYCLE_TIME / -math.log(0.95)
     """Time constant of the discount, s: gamma per cycle = exp(-cycle_time / this), which is
-    the paper's 0.95 at 33 ms (0.643 s)."""
+    the paper's 0.95 at 33 ms (0.643 s); a slow drive's is longer
+    (:attr:`discount_time_constants`)."""
+    discount_time_constants: float = 2.35
+    """The discount's time constant is at least this many of the drive's identified time
+    constants, so a slow drive's large reversals stay within the horizon the costs are summed
+    over (the Tribot's free wheel, 0.03 s, keeps the paper's 0.95; its floor load, 0.55 s,
+    gets 1.3 s)."""
     nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20), delta_max=1.0))
     """Network and Rprop settings: hidden layers of 20 instead of the paper's 10, and Rprop's
     largest step 1 instead of 50, because over 30 warm-started NFQ calls the larger steps let
@@ -105,7 +111,8 @@ class Recipe:
                              f"{self.target_fraction!r}")
         if not (isinstance(self.inband_cost, int | float) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"Recipe.inband_cost must be in [0, 1), got {self.inband_cost!r}")
-        for name in ("episode_seconds", "discount_horizon", "episode_time_constants"):
+        for name in ("episode_seconds", "discount_horizon", "episode_time_constants",
+                     "discount_time_constants"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"Recipe.{name} must be a finite number of s > 0, got "
@@ -120,23 +127,32 @@ class Recipe:
         seconds = max(self.episode_seconds, self.episode_time_constants * time_constant)
         return max(2, round(seconds / _cycle(cycle_time)))
 
-    def discount(self, cycle_time: float) -> float:
-        """The discount gamma per cycle at ``cycle_time`` s."""
-        return math.exp(-_cycle(cycle_time) / self.discount_horizon)
+    def horizon(self, time_constant: float = 0.0) -> float:
+        """The discount's time constant, s, for a drive of ``time_constant`` s."""
+        return max(self.discount_horizon, self.discount_time_constants * float(time_constant))
 
-    def nfq_config(self, cycle_time: float, seed: int) -> NFQConfig:
-        """:attr:`nfq` with the discount of ``cycle_time`` and the run's seed."""
-        return dataclasses.replace(self.nfq, discount=self.discount(cycle_time), seed=int(seed))
+    def discount(self, cycle_time: float, time_constant: float = 0.0) -> float:
+        """The discount gamma per cycle at ``cycle_time`` s for a drive of ``time_constant``
+        s."""
+        return math.exp(-_cycle(cycle_time) / self.horizon(time_constant))
+
+    def nfq_config(self, cycle_time: float, seed: int, time_constant: float = 0.0) -> NFQConfig:
+        """:attr:`nfq` with the discount of ``cycle_time`` and ``time_constant`` (s) and the
+        run's seed."""
+        return dataclasses.replace(self.nfq, discount=self.discount(cycle_time, time_constant),
+                                   seed=int(seed))
 
     def learning_task(self, task: SpeedTaskConfig) -> SpeedTaskConfig:
         """``task`` with the recipe's cost shaping: the task learning optimises."""
         return dataclasses.replace(task, inband_cost=float(self.inband_cost))
 
-    def describe(self, cycle_time: float) -> str:
-        """One line on what the recipe does at ``cycle_time`` s (for reports and ``train``)."""
-        return (f"{self.episode_cycles(cycle_time)} cycles per {self.episode_seconds:g} s "
-                f"episode, discount {self.discount(cycle_time):.4f} per "
-                f"{1e3 * cycle_time:g} ms cycle ({self.discount_horizon:.3f} s horizon)")
+    def describe(self, cycle_time: float, time_constant: float = 0.0) -> str:
+        """One line on what the recipe does at ``cycle_time`` s for a drive of
+        ``time_constant`` s (for reports and ``train``)."""
+        cycles = self.episode_cycles(cycle_time, time_constant)
+        return (f"{cycles} cycles per {cycles * cycle_time:g} s episode, discount "
+                f"{self.discount(cycle_time, time_constant):.4f} per {1e3 * cycle_time:g} ms "
+                f"cycle ({self.horizon(time_constant):.3f} s horizon)")
 
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:
