@@ -489,6 +489,9 @@ def learn(
                 collector=collector, progress=None if quiet else (
                     lambda e, n: typer.echo(f"episode {e}/{n}") if e % 10 == 0 else None))
             _say_identified(result.identification, period, quiet)
+            if not quiet:  # a slow drive's episodes and horizon are longer than announced
+                typer.echo("for this drive: "
+                           + recipe.describe(period, result.identification.time_constant))
         except RoundStopped as exc:
             stopped = f"a run of episodes stopped ({exc})"
         except RuntimeError as exc:  # the identification cut short, or nothing valid recorded
