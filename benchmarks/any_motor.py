@@ -28,6 +28,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from nfqdrive.cli.sweep import experiment_defaults
 from nfqdrive.experiments.reproduce import update_readme
 from nfqdrive.plants.motors import preset_names
 from nfqdrive.trials import read_results, seed_figures
@@ -101,9 +102,10 @@ def main(argv: list[str]) -> None:
                         help="write the table into README.md and docs/motors.md")
     args = parser.parse_args(argv)
     rows: list[dict] = []
+    current = experiment_defaults("motor")  # rows made under older defaults stay out
     for name, settings in sweeps(args.every_load).items():
         run_sweep(args.out / name, settings, args.seeds, args.workers)
-        rows += read_results(args.out / name)
+        rows += [row for row in read_results(args.out / name) if row.get("defaults") == current]
     lines = table(rows)
     print("\n".join(lines))
     if args.write:

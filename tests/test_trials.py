@@ -4,8 +4,11 @@ import pytest
 from typer.testing import CliRunner
 
 from nfqdrive.cli import app
+from nfqdrive.cli.sweep import experiment_defaults
+from nfqdrive.experiments.motor import MotorExperimentConfig
 from nfqdrive.trials import (
     Trial,
+    fingerprint,
     grid,
     nested,
     parse_seeds,
@@ -50,6 +53,22 @@ def test_a_sweep_writes_one_row_per_trial_records_a_failure_and_resumes(tmp_path
     assert figures(again) == figures(rows)
 
 
+def test_a_trial_finished_under_other_defaults_runs_again_and_keeps_the_old_row(tmp_path):
+    old = run_trials([Trial("motor", MOTOR, 0, TINY, defaults="before")], tmp_path)
+    seen = []
+    new = run_trials([Trial("motor", MOTOR, 0, TINY, defaults="after")], tmp_path,
+                     progress=lambda row, done, total: seen.append(row))
+    assert len(seen) == 1 and new[0]["defaults"] == "after"  # run again, not resumed
+    assert sorted(r["defaults"] for r in read_results(tmp_path)) == ["after", "before"]
+    assert old[0]["defaults"] == "before"
+    # the sweep command's trials carry the experiment's defaults, which change with a recipe's
+    assert experiment_defaults("motor") == fingerprint(MotorExperimentConfig().to_dict())
+    assert experiment_defaults("motor") != experiment_defaults("robot")
+    assert fingerprint({"a": 1, "b": 2}) == fingerprint({"b": 2, "a": 1}) != fingerprint({"a": 2})
+    with pytest.raises(ValueError, match="unknown experiment"):
+        experiment_defaults("pendulum")
+
+
 def test_the_summary_table_takes_medians_and_counts_unsettled_seeds_as_worst():
     rows = [{"status": "ok", "set.epsilon": "0.1", "optimality_ratio.air": r,
              "settled_fraction.air": f} for r, f in ((1.0, 1.0), (3.0, 0.9), (None, 0.0))]
@@ -85,6 +104,7 @@ def test_the_sweep_command_runs_a_grid_and_draws_its_summary(tmp_path):
     assert result.exit_code == 0, result.output
     rows = read_results(tmp_path)
     assert sorted(r["set.epsilon"] for r in rows) == ["0.1", "0.3"]
+    assert {r["defaults"] for r in rows} == {experiment_defaults("motor")}
     assert (tmp_path / "summary.png").exists()
     summary = (tmp_path / "summary.md").read_text()
     assert "epsilon=0.1" in summary and "epsilon=0.3" in summary and "| air | 1 |" in summary

@@ -7,11 +7,13 @@ on Ray (started locally by ``ray.init()`` when no address is given, or joining a
 ``address``), and writes ``results.parquet`` after every trial: one row per trial with its
 experiment, seed, every swept field, status (``ok`` or ``error`` with the error's text) and
 wall time, then the trial's figures. A failing trial is recorded, not fatal, and is run again
-next time; a finished one never is.
+next time; a finished one never is -- unless the defaults its settings override have changed
+since (a trial carries their :func:`fingerprint`; the old row stays in the table).
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import itertools
 import json
@@ -39,17 +41,27 @@ class Trial:
         function: The trial function, ``module:function``.
         seed: The seed (an int >= 0).
         settings: Field -> value overrides (JSON-able; ``a.b`` keys nest).
+        defaults: :func:`fingerprint` of the defaults ``settings`` override (the experiment's
+            default configuration), so a trial finished under other defaults is not this one.
     """
 
     experiment: str
     function: str
     seed: int
     settings: dict[str, Any] = field(default_factory=dict)
+    defaults: str = ""
 
     @property
     def key(self) -> str:
         """A stable identity of the trial (finished trials are found by it)."""
-        return json.dumps([self.experiment, self.seed, self.settings], sort_keys=True)
+        return json.dumps([self.experiment, self.seed, self.settings, self.defaults],
+                          sort_keys=True)
+
+
+def fingerprint(defaults: dict[str, Any]) -> str:
+    """A short, stable hash of a JSON-able configuration (12 hex digits)."""
+    text = json.dumps(defaults, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def parse_seeds(text: str) -> range:
@@ -83,13 +95,14 @@ def parse_assignment(text: str, option: str) -> tuple[str, str]:
 
 
 def grid(experiment: str, function: str, seeds: range, fixed: dict[str, Any],
-         varied: dict[str, list[Any]]) -> list[Trial]:
-    """Every combination of the ``varied`` values, with ``fixed``, at every seed."""
+         varied: dict[str, list[Any]], defaults: str = "") -> list[Trial]:
+    """Every combination of the ``varied`` values, with ``fixed``, at every seed (over the
+    defaults of fingerprint ``defaults``)."""
     names = list(varied)
     trials = []
     for combination in itertools.product(*(varied[n] for n in names)):
         settings = {**fixed, **dict(zip(names, combination, strict=True))}
-        trials += [Trial(experiment, function, seed, settings) for seed in seeds]
+        trials += [Trial(experiment, function, seed, settings, defaults) for seed in seeds]
     return trials
 
 
@@ -109,8 +122,9 @@ def run_one(trial: Trial) -> dict[str, Any]:
     """Run one trial in this process; its row (errors are caught and recorded)."""
     start = time.perf_counter()
     row: dict[str, Any] = {"experiment": trial.experiment, "seed": trial.seed,
-                           "key": trial.key, **{f"set.{k}": json.dumps(v)
-                                                for k, v in sorted(trial.settings.items())}}
+                           "key": trial.key, "defaults": trial.defaults,
+                           **{f"set.{k}": json.dumps(v)
+                              for k, v in sorted(trial.settings.items())}}
     try:
         module, _, name = trial.function.partition(":")
         function: Callable = getattr(importlib.import_module(module), name)
@@ -151,8 +165,8 @@ def _column_order(name: str) -> tuple[int, str]:
     first = ["experiment", "seed", "status"]
     if name in first:
         return (first.index(name), name)
-    return (1 if name.startswith("set.") else 3 if name in ("error", "traceback", "key") else 2,
-            name)
+    last = ("error", "traceback", "key", "defaults")
+    return (1 if name.startswith("set.") else 3 if name in last else 2, name)
 
 
 def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", workers: int = 1,

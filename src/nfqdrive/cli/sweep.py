@@ -14,6 +14,20 @@ TRIALS = {"motor": "nfqdrive.experiments.motor:trial",
           "robot": "nfqdrive.experiments.robot:trial"}
 
 
+def experiment_defaults(experiment: str) -> str:
+    """The fingerprint of an experiment's default configuration (its recipe included): a
+    trial run under other defaults is run again."""
+    from nfqdrive import trials as runner
+
+    if experiment == "motor":
+        from nfqdrive.experiments.motor import MotorExperimentConfig as Config
+    elif experiment == "robot":
+        from nfqdrive.experiments.robot import RobotExperimentConfig as Config
+    else:
+        raise ValueError(f"unknown experiment {experiment!r}; choose one of {sorted(TRIALS)}")
+    return runner.fingerprint(Config().to_dict())
+
+
 def register(app: typer.Typer) -> None:
     """Add ``sweep`` to ``app``."""
     app.command("sweep")(sweep)
@@ -72,7 +86,8 @@ def sweep(
                 fixed[name] = runner.parse_value(value)
             else:
                 varied[name] = [runner.parse_value(v) for v in value.split(",")]
-    trials = runner.grid(experiment, TRIALS[experiment], chosen, fixed, varied)
+    trials = runner.grid(experiment, TRIALS[experiment], chosen, fixed, varied,
+                         experiment_defaults(experiment))
     typer.echo(f"{len(trials)} trials of {experiment} on {backend} with {workers} worker(s)")
 
     def report(row, done: int, total: int) -> None:
