@@ -1,6 +1,8 @@
 """The commands drive the emulated vendor drivers end to end (``--plant roboclaw:`` and
 ``dynamixel:``, ``sim-board --protocol``)."""
 
+import re
+
 import pytest
 from typer.testing import CliRunner
 
@@ -25,7 +27,10 @@ def test_collect_train_run_through_an_emulated_driver(tmp_path, protocol, spec):
         assert result.exit_code in (0, 3), result.output
         loaded = read_log(log)
         first = loaded.metadata["identification_cycles"]  # longer than the 2 x 15 budget:
-        assert len(loaded) == (first + sum(episode_lengths(2 * 15, 15, first))) * 3  # one episode
+        planned = (first + sum(episode_lengths(2 * 15, 15, first))) * 3  # one episode
+        # a late cycle is invalid and gives no transition: every motor-cycle is logged or counted
+        not_logged = int(re.search(r"\((\d+) motor-cycles not logged", result.output).group(1))
+        assert len(loaded) + not_logged == planned and not_logged <= 3 * 3, result.output
         assert loaded.metadata["plant"]["class"] != "DCMotor"
         config = tmp_path / "recipe.json"
         config.write_text('{"nfq": {"epochs": 5, "hidden": [6, 5]}, "relabel_targets": 0}')
