@@ -12,8 +12,8 @@ its 15 nearest neighbours among the other decisions (features standardised), fro
 - (I, U, w): the paper's state without the target. The armature equation
   ``L dI/dt = u V - R I - k w`` holds no load: the current follows from U and w on every load,
   so it can add nothing;
-- (I, U, w) and the speed change over the last cycle (dw, rad/s): the load is in
-  ``J dw/dt = k I - load torque``, which needs two readings of the speed.
+- (U, w) and (I, U, w), each with the speed change over the last cycle (dw, rad/s): the load
+  is in ``J dw/dt = k I - load torque``, which needs two readings of the speed.
 
 Prints one Markdown table (the share of decisions whose load is named right; chance 1/3).
 """

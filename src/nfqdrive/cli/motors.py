@@ -570,8 +570,7 @@ def train(
                       f", not the paper's {PAPER_CYCLE_TIME * 1e3:g} ms: the recipe's "
                       "horizons are in seconds and scale with it")
                    + f"): {recipe.describe(cycle, header.time_constant)}; relabelled "
-                   f"targets within +-{limit:.1f} "
-                   "rad/s")
+                   f"targets within +-{limit:.1f} rad/s")
     start = time.perf_counter()
     try:
         result = train_controller(transitions, task, recipe, cycle_time=cycle,
