@@ -73,8 +73,14 @@ def test_a_slow_drive_is_discounted_over_a_horizon_its_time_constant_sets():
     assert recipe.nfq_config(0.033, 0, slow).discount == pytest.approx(
         math.exp(-0.033 / (recipe.discount_time_constants * slow)))
     assert recipe.discount(0.033, slow) > 0.95
+    # a slower drive's horizon stops at the cap; an explicit longer horizon still applies
+    slower = 2 * recipe.discount_horizon_max / recipe.discount_time_constants
+    assert recipe.horizon(slower) == pytest.approx(recipe.discount_horizon_max)
+    assert Recipe(discount_horizon=2.0).horizon(slower) == pytest.approx(2.0)
     with pytest.raises(ValueError, match="discount_time_constants"):
         Recipe(discount_time_constants=0.0)
+    with pytest.raises(ValueError, match="discount_horizon_max"):
+        Recipe(discount_horizon_max=-1.0)
 
 
 def test_streams_are_independent_and_reproducible():

@@ -80,9 +80,14 @@ class Recipe:
     (:attr:`discount_time_constants`)."""
     discount_time_constants: float = 2.35
     """The discount's time constant is at least this many of the drive's identified time
-    constants, so a slow drive's large reversals stay within the horizon the costs are summed
-    over (the Tribot's free wheel, 0.03 s, keeps the paper's 0.95; its floor load, 0.55 s,
-    gets 1.3 s)."""
+    constants (up to :attr:`discount_horizon_max`), so a slow drive's large reversals stay
+    within the horizon the costs are summed over (the Tribot's free wheel, 0.03 s, keeps the
+    paper's 0.95; its floor load, 0.55 s, gets 1.3 s)."""
+    discount_horizon_max: float = 1.3
+    """The longest horizon, s, the time-constant rule sets: longer ones leave more of the NFQ
+    iterations' cost propagation unfinished (gamma^60 is 0.22 at 1.3 s, 0.35 at 1.9 s), and
+    measured worse on the slowest drives (docs/measured-settings.md). An explicit
+    :attr:`discount_horizon` above it still applies."""
     nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20), delta_max=1.0))
     """Network and Rprop settings: hidden layers of 20 instead of the paper's 10, and Rprop's
     largest step 1 instead of 50, because over 30 warm-started NFQ calls the larger steps let
@@ -112,7 +117,7 @@ class Recipe:
         if not (isinstance(self.inband_cost, int | float) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"Recipe.inband_cost must be in [0, 1), got {self.inband_cost!r}")
         for name in ("episode_seconds", "discount_horizon", "episode_time_constants",
-                     "discount_time_constants"):
+                     "discount_time_constants", "discount_horizon_max"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"Recipe.{name} must be a finite number of s > 0, got "
@@ -128,8 +133,12 @@ class Recipe:
         return max(2, round(seconds / _cycle(cycle_time)))
 
     def horizon(self, time_constant: float = 0.0) -> float:
-        """The discount's time constant, s, for a drive of ``time_constant`` s."""
-        return max(self.discount_horizon, self.discount_time_constants * float(time_constant))
+        """The discount's time constant, s, for a drive of ``time_constant`` s: the recipe's
+        :attr:`discount_horizon`, or :attr:`discount_time_constants` of the drive's time
+        constant where that is longer, up to :attr:`discount_horizon_max`."""
+        by_drive = min(self.discount_time_constants * float(time_constant),
+                       self.discount_horizon_max)
+        return max(self.discount_horizon, by_drive)
 
     def discount(self, cycle_time: float, time_constant: float = 0.0) -> float:
         """The discount gamma per cycle at ``cycle_time`` s for a drive of ``time_constant``
