@@ -9,23 +9,24 @@ import typer
 
 from nfqdrive.cli.common import fail, out_dir
 
-#: The experiments a sweep runs and their trial functions (``module:function``).
-TRIALS = {"motor": "nfqdrive.experiments.motor:trial",
-          "robot": "nfqdrive.experiments.robot:trial"}
+#: The experiments a sweep runs, by the module holding each: its ``trial(settings, seed)``
+#: function and ``TRIAL_CONFIG``, the configuration class whose defaults the trial runs under.
+EXPERIMENTS = {"motor": "nfqdrive.experiments.motor",
+               "robot": "nfqdrive.experiments.robot"}
 
 
 def experiment_defaults(experiment: str) -> str:
     """The fingerprint of an experiment's default configuration (its recipe included): a
     trial run under other defaults is run again."""
+    import importlib
+
     from nfqdrive import trials as runner
 
-    if experiment == "motor":
-        from nfqdrive.experiments.motor import MotorExperimentConfig as Config
-    elif experiment == "robot":
-        from nfqdrive.experiments.robot import RobotExperimentConfig as Config
-    else:
-        raise ValueError(f"unknown experiment {experiment!r}; choose one of {sorted(TRIALS)}")
-    return runner.fingerprint(Config().to_dict())
+    if experiment not in EXPERIMENTS:
+        raise ValueError(f"unknown experiment {experiment!r}; choose one of "
+                         f"{sorted(EXPERIMENTS)}")
+    config = importlib.import_module(EXPERIMENTS[experiment]).TRIAL_CONFIG
+    return runner.fingerprint(config().to_dict())
 
 
 def register(app: typer.Typer) -> None:
@@ -65,8 +66,9 @@ def sweep(
     from nfqdrive import trials as runner
 
     out_dir(out)
-    if experiment not in TRIALS:
-        raise typer.BadParameter(f"choose one of {sorted(TRIALS)}", param_hint="--experiment")
+    if experiment not in EXPERIMENTS:
+        raise typer.BadParameter(f"choose one of {sorted(EXPERIMENTS)}",
+                                 param_hint="--experiment")
     if backend not in ("local", "ray"):
         raise typer.BadParameter("choose local or ray", param_hint="--backend")
     if address is not None and backend != "ray":
@@ -86,7 +88,7 @@ def sweep(
                 fixed[name] = runner.parse_value(value)
             else:
                 varied[name] = [runner.parse_value(v) for v in value.split(",")]
-    trials = runner.grid(experiment, TRIALS[experiment], chosen, fixed, varied,
+    trials = runner.grid(experiment, f"{EXPERIMENTS[experiment]}:trial", chosen, fixed, varied,
                          experiment_defaults(experiment))
     typer.echo(f"{len(trials)} trials of {experiment} on {backend} with {workers} worker(s)")
 
