@@ -9,10 +9,12 @@ import typer
 
 from nfqdrive.cli.common import fail, out_dir
 
-#: The experiments a sweep runs, by the module holding each: its ``trial(settings, seed)``
-#: function and ``TRIAL_CONFIG``, the configuration class whose defaults the trial runs under.
-EXPERIMENTS = {"motor": "nfqdrive.experiments.motor",
-               "robot": "nfqdrive.experiments.robot"}
+#: The experiments a sweep runs: each one's trial function ``trial(settings, seed)`` and the
+#: configuration class whose defaults the trial runs under (``module:name``).
+EXPERIMENTS = {"motor": ("nfqdrive.experiments.motor:trial",
+                         "nfqdrive.experiments.motor:MotorExperimentConfig"),
+               "robot": ("nfqdrive.experiments.robot:trial",
+                         "nfqdrive.experiments.robot:RobotExperimentConfig")}
 
 
 def experiment_defaults(experiment: str) -> str:
@@ -25,7 +27,8 @@ def experiment_defaults(experiment: str) -> str:
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; choose one of "
                          f"{sorted(EXPERIMENTS)}")
-    config = importlib.import_module(EXPERIMENTS[experiment]).TRIAL_CONFIG
+    module, name = EXPERIMENTS[experiment][1].split(":")
+    config = getattr(importlib.import_module(module), name)
     return runner.fingerprint(config().to_dict())
 
 
@@ -88,7 +91,7 @@ def sweep(
                 fixed[name] = runner.parse_value(value)
             else:
                 varied[name] = [runner.parse_value(v) for v in value.split(",")]
-    trials = runner.grid(experiment, f"{EXPERIMENTS[experiment]}:trial", chosen, fixed, varied,
+    trials = runner.grid(experiment, EXPERIMENTS[experiment][0], chosen, fixed, varied,
                          experiment_defaults(experiment))
     typer.echo(f"{len(trials)} trials of {experiment} on {backend} with {workers} worker(s)")
 

@@ -323,10 +323,6 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
     return "\n".join(lines) + "\n"
 
 
-#: The configuration :func:`trial` runs under (``nfqdrive sweep`` fingerprints its defaults).
-TRIAL_CONFIG = MotorExperimentConfig
-
-
 def trial(settings: dict, seed: int) -> dict:
     """One trial of ``nfqdrive sweep --experiment motor``: learn with ``settings`` (recipe
     fields, ``nfq`` nested, plus this experiment's ``motor``, ``loads``, ``band``,

@@ -487,10 +487,6 @@ def render_report(metrics: dict, config: RobotExperimentConfig) -> str:
 _REFERENCES: dict[str, References] = {}
 
 
-#: The configuration :func:`trial` runs under (``nfqdrive sweep`` fingerprints its defaults).
-TRIAL_CONFIG = RobotExperimentConfig
-
-
 def trial(settings: dict, seed: int) -> dict:
     """One trial of ``nfqdrive sweep --experiment robot``: random driving and offline NFQ with
     ``settings`` (recipe fields over the robot's, ``nfq`` nested, plus this experiment's
