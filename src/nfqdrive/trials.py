@@ -118,6 +118,12 @@ def nested(settings: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def resolve(path: str) -> Any:
+    """The object a ``module:name`` path names (its module imported)."""
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def run_one(trial: Trial) -> dict[str, Any]:
     """Run one trial in this process; its row (errors are caught and recorded)."""
     start = time.perf_counter()
@@ -126,8 +132,7 @@ def run_one(trial: Trial) -> dict[str, Any]:
                            **{f"set.{k}": json.dumps(v)
                               for k, v in sorted(trial.settings.items())}}
     try:
-        module, _, name = trial.function.partition(":")
-        function: Callable = getattr(importlib.import_module(module), name)
+        function: Callable = resolve(trial.function)
         figures = function(nested(trial.settings), trial.seed)
         row.update(status="ok", error="", **figures)
     except Exception as exc:  # recorded in the table, the sweep goes on

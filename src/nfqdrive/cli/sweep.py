@@ -20,15 +20,12 @@ EXPERIMENTS = {"motor": ("nfqdrive.experiments.motor:trial",
 def experiment_defaults(experiment: str) -> str:
     """The fingerprint of an experiment's default configuration (its recipe included): a
     trial run under other defaults is run again."""
-    import importlib
-
     from nfqdrive import trials as runner
 
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; choose one of "
                          f"{sorted(EXPERIMENTS)}")
-    module, name = EXPERIMENTS[experiment][1].split(":")
-    config = getattr(importlib.import_module(module), name)
+    config = runner.resolve(EXPERIMENTS[experiment][1])
     return runner.fingerprint(config().to_dict())
 
 
