@@ -32,6 +32,40 @@ def test_command_line_loads_without_pytorch():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
+def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn(tmp_path):
+    """The user's pooled-load path picks the load signal `nfqdrive motor` does."""
+    from nfqdrive.control.nfq_controller import NFQController
+    from nfqdrive.data import read_log
+
+    runner = CliRunner()
+    config = tmp_path / "recipe.json"
+    config.write_text('{"episodes": 2, "relabel_targets": 1, "nfq": {"hidden": [6, 5], '
+                      '"epochs": 10}}')
+    pooled = ["--plant", "sim", "--motors", "3", "--load", "air,floor,heavy"]
+    result = runner.invoke(app, ["learn", *pooled, "--out", str(tmp_path / "run"),
+                                 "--config", str(config), "--quiet"])
+    assert result.exit_code == 0, result.output
+    learned = NFQController.load(tmp_path / "run" / "controller.npz")
+    assert learned.task.config.load_signal == "speed_change"
+    log = tmp_path / "log.parquet"
+    result = runner.invoke(app, ["collect", *pooled, "--fast", "--episodes", "2", "--cycles",
+                                 "100", "--out", str(log), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert read_log(log).state_names[0] == "speed_change"
+    result = runner.invoke(app, ["train", str(log), "--out", str(tmp_path / "c.npz"),
+                                 "--config", str(config), "--iterations", "2", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert NFQController.load(tmp_path / "c.npz").task.config.speed_change_input
+    result = runner.invoke(app, ["collect", "--plant", "sim", "--fast", "--load-signal",
+                                 "speed_change", "--out", str(tmp_path / "one.parquet"),
+                                 "--episodes", "2", "--cycles", "100", "--quiet"])
+    assert result.exit_code == 0, result.output  # one load, the signal asked for
+    assert read_log(tmp_path / "one.parquet").state_names[0] == "speed_change"
+    result = runner.invoke(app, ["learn", "--plant", "sim", "--load-signal", "torque",
+                                 "--out", str(tmp_path / "bad")])
+    assert result.exit_code == 2 and "speed-change" in result.output
+
+
 def test_learn_train_run_on_your_own_plant_class(tmp_path):
     """A plant class the package never saw, named on the command line, takes every path."""
     runner = CliRunner()

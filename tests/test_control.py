@@ -24,6 +24,7 @@ from nfqdrive.plants.protocol import Reading
         ({"action_values": (0.1, 0.1)}, "distinct"),
         ({"inband_cost": 1.0}, "inband_cost"),
         ({"inband_cost": -0.1}, "inband_cost"),
+        ({"load_signal": "torque"}, "load_signal"),
     ],
 )
 def test_bad_task_configuration_gets_a_clear_error(kwargs, match):
@@ -168,3 +169,21 @@ def test_steering_driver_explores_with_epsilon_and_is_seeded():
         SteeringDriver(task, rng=np.random.default_rng(0), epsilon=1.5)
     with pytest.raises(ValueError, match="non-zero"):
         SteeringDriver(SpeedTaskConfig(action_values=(0.0,)), rng=np.random.default_rng(0))
+
+
+def test_the_speed_change_load_signal_is_0_after_reset_then_the_change_per_decision():
+    task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
+    assert task.config.state_names == ("speed_change", "u", "error", "speed")
+    assert task.config.state_units[0] == "rad/s per cycle"
+    ctl = RandomIntegratingController(task, rng=np.random.default_rng(0))
+    ctl.reset(np.zeros(2))
+    for speed, expected in (([10.0, -3.0], [0.0, 0.0]), ([12.5, -4.0], [2.5, -1.0]),
+                            ([11.0, -4.0], [-1.5, 0.0])):
+        ctl(Reading(current=np.array([7.0, 7.0]), speed=np.array(speed)), np.zeros(2))
+        assert ctl.last_states[:, 0].tolist() == expected
+    ctl.reset(np.zeros(2))  # a new run has seen no speed yet
+    ctl(Reading(current=np.zeros(2), speed=np.array([50.0, 50.0])), np.zeros(2))
+    assert ctl.last_states[:, 0].tolist() == [0.0, 0.0]
+    paper = SpeedTask()
+    assert paper.state(Reading(current=np.array([7.0]), speed=np.array([3.0])), np.zeros(1),
+                       np.zeros(1), np.array([1.0]))[0, 0] == 7.0

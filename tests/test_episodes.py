@@ -49,6 +49,43 @@ def test_transitions_follow_the_documented_convention_and_charge_s_prime():
     assert np.array_equal(t.actions, traj.actions.ravel())
 
 
+@pytest.mark.parametrize("controller", ["nfq", "steering"])
+def test_speed_change_transitions_hold_the_states_the_controller_saw(controller):
+    from nfqdrive.control.drivers import SteeringDriver
+    from nfqdrive.control.nfq_controller import NFQController, untrained_q
+
+    task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
+    ctl = (NFQController(untrained_q(task, seed=1), task, epsilon=0.3,
+                         rng=np.random.default_rng(4)) if controller == "nfq"
+           else SteeringDriver(task, rng=np.random.default_rng(4)))
+    seen = []
+    plant = DCMotor(n_motors=2)
+    targets = np.array([60.0, -40.0]) * np.ones((25, 1))
+    first = run(plant, ctl, targets, seed=3,
+                observer=lambda *_: seen.append(ctl.last_states.copy()))
+    second = run(plant, ctl, -targets, start=first.end,
+                 observer=lambda *_: seen.append(ctl.last_states.copy()))
+    rows = [transitions(part, task).transitions for part in (first, second)]
+    states = np.concatenate([r.states for r in rows])
+    assert np.array_equal(states, np.concatenate(seen).reshape(-1, 4))
+    assert np.array_equal(rows[0].next_states[:-2], rows[0].states[2:])  # s' is the next s
+    assert rows[1].states[:2, 0].tolist() == [0.0, 0.0]  # a new run's first decision
+    assert np.allclose(rows[0].states[2:, 0], np.diff(first.speed[:-1], axis=0).ravel())
+
+
+def test_a_speed_change_needs_the_decision_before_to_be_valid():
+    task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
+    traj = run(FirstOrderMotor(1), RandomIntegratingController(
+        task, rng=np.random.default_rng(3)), 30.0, cycles=10, seed=1)
+    valid = traj.valid.copy()
+    valid[4] = False  # decision 5's speed change would span a cycle that was not its own
+    broken = Trajectory(traj.speed, traj.current, traj.target, traj.u, traj.u_before,
+                        traj.actions, valid, traj.cycle_time)
+    assert sorted(set(range(10)) - set(transitions(broken, task).step.tolist())) == [4, 5]
+    paper = transitions(broken, SpeedTask())
+    assert sorted(set(range(10)) - set(paper.step.tolist())) == [4]
+
+
 def test_rows_the_plant_did_not_see_are_dropped():
     task = SpeedTask()
     traj = run(FirstOrderMotor(1), RandomIntegratingController(
@@ -84,9 +121,9 @@ def test_continuing_from_the_end_equals_one_long_run():
 
 def test_make_transitions_is_the_relabelling_formula():
     task = SpeedTask()
-    t = make_transitions(task, current=np.array([1.0]), u_previous=np.array([0.2]),
+    t = make_transitions(task, load_input=np.array([1.0]), u_previous=np.array([0.2]),
                          speed=np.array([30.0]), actions=np.array([4]),
-                         next_current=np.array([1.1]), u=np.array([0.21]),
+                         next_load_input=np.array([1.1]), u=np.array([0.21]),
                          next_speed=np.array([31.0]), target=np.array([40.0]))
     assert t.states.tolist() == [[1.0, 0.2, 10.0, 30.0]]
     assert t.next_states.tolist() == [[1.1, 0.21, 9.0, 31.0]]

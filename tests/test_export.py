@@ -31,7 +31,13 @@ from nfqdrive.control.nfq_controller import (
     NFQController,
     untrained_q,
 )
-from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
+from nfqdrive.control.task import (
+    LOAD_SIGNALS,
+    STATE_NAMES,
+    STATE_UNITS,
+    SpeedTask,
+    SpeedTaskConfig,
+)
 from nfqdrive.export import (
     build_host_test,
     export,
@@ -41,7 +47,7 @@ from nfqdrive.export import (
     fold,
     load_controller,
 )
-from nfqdrive.export.c_export import MCU_CFLAGS, STRICT_CFLAGS
+from nfqdrive.export.c_export import MCU_CFLAGS, STRICT_CFLAGS, generate_c
 from nfqdrive.export.network import fingerprint
 from nfqdrive.nfq.qfunction import FORMAT_NAME, FORMAT_VERSION, QFunction
 from nfqdrive.plants import Reading
@@ -159,15 +165,21 @@ def _agreement(ctl: NFQController, states: np.ndarray, actions: np.ndarray,
     return int(differ.size)
 
 
-def _record(ctl: NFQController, cycles: int = 400, seed: int = 3):
+def _record(ctl: NFQController, cycles: int = 400, seed: int = 3,
+            resets: dict[int, float] | None = None):
     """Readings, targets, actions and outputs of a closed-loop run on a first-order motor
-    model with noise, all readings rounded to float32 (what a firmware would get)."""
+    model with noise, all readings rounded to float32 (what a firmware would get).
+    ``resets``: {cycle: u0}, ``ctl.reset(u0)`` just before that cycle's decision, while the
+    motor keeps turning (so a speed-change input must forget the speed before the reset)."""
     rng = np.random.default_rng(seed)
     ctl.reset(np.zeros(1))
     speed, u = 0.0, 0.0
     levels = rng.uniform(-100, 100, cycles // 50 + 1)
     readings, targets, actions, outputs = [], [], [], []
     for t in range(cycles):
+        if resets and t in resets:
+            ctl.reset(np.array([resets[t]]))
+            u = float(ctl.u[0])
         speed += 0.25 * (115.0 * u - speed)
         current = np.float32(2.0 * u - 0.015 * speed + rng.normal(0, 0.05))
         measured = np.float32(speed + rng.normal(0, 0.5))
@@ -189,13 +201,16 @@ def _assert_sequence(actions, outputs, ref_actions, ref_outputs) -> None:
 
 
 def _rewrite(src: Path, dst: Path, header_changes=None, drop=()) -> Path:
-    """Copy a controller file with header fields changed or array entries dropped."""
+    """Copy a controller file with header fields changed or array entries dropped
+    (``{"task": dict}`` replaces the controller's task configuration)."""
     with np.load(src, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files if k not in drop}
     header = json.loads(str(arrays["header"][()]))
     for key, value in (header_changes or {}).items():
         if key == "controller_version":
             header["metadata"]["controller"]["version"] = value
+        elif key == "task":
+            header["metadata"]["controller"]["task"] = value
         elif key == "no_controller":
             header["metadata"].pop("controller")
         else:
@@ -266,6 +281,9 @@ def test_numpy_loader_constants_match_nfqdrive(tmp_path):
     mod = _import_loader(export_numpy(_make("untrained"), tmp_path)[0])
     assert (mod.FORMAT_NAME, mod.FORMAT_VERSION) == (FORMAT_NAME, FORMAT_VERSION)
     assert (mod.CONTROLLER_KIND, mod.CONTROLLER_VERSION) == (CONTROLLER_KIND, CONTROLLER_VERSION)
+    assert (mod.STATE_NAMES, mod.STATE_UNITS) == (STATE_NAMES, STATE_UNITS)
+    assert mod.LOAD_SIGNALS == LOAD_SIGNALS
+    assert mod.DEFAULT_LOAD_SIGNAL == SpeedTaskConfig().load_signal
 
 
 def test_numpy_parity(controller, states, tmp_path):
@@ -410,6 +428,251 @@ def test_c_nonfinite_input_holds_u(c_build):
     out = subprocess.run([str(c_build), "q"], input="0 0 nan 0\n", capture_output=True,
                          text=True, check=True).stdout
     assert out.split()[0] == "-1"
+
+
+# --------------------------------------------------------------------------- speed change
+# Controllers whose state[0] is the speed change since the last decision (rad/s per cycle),
+# not the current. The networks are random ones whose decisions depend on that input (on the
+# recorded run, over half of them change if state[0] were the current or 0; checked by
+# test_speed_change_run_exercises_state0), so a layout bug in an export changes actions.
+SPEED_CHANGE_KINDS = ["tanh-linear", "sigmoid"]
+# Resets in the middle of the run, during speed transients (targets change every 50 cycles,
+# and the reset's U0 moves the motor): the first decision after each must see speed change 0,
+# not the change since the decision before the reset, which would pick another action there
+# (checked by test_speed_change_run_exercises_state0).
+RESETS = {52: 0.3, 202: -0.5}
+
+
+def _make_speed_change(kind: str) -> NFQController:
+    task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
+    # input scale 1/2 (rad/s per cycle)^-1 on state[0]: speed changes are a few rad/s per cycle
+    scale = 1.0 / np.array([2.0, 0.5, 50.0, 50.0, 0.15])
+    if kind == "tanh-linear":
+        q = _random_q(task, np.random.default_rng(5), (16, 8), "tanh", "linear",
+                      input_scale=scale)
+    elif kind == "sigmoid":
+        q = _random_q(task, np.random.default_rng(1), (8,), "sigmoid", "sigmoid",
+                      input_scale=scale)
+    else:
+        raise ValueError(kind)
+    return NFQController(q, task)
+
+
+@pytest.fixture(scope="module", params=SPEED_CHANGE_KINDS)
+def speed_change_ctl(request) -> NFQController:
+    return _make_speed_change(request.param)
+
+
+@pytest.fixture(scope="module")
+def speed_change_run(speed_change_ctl):
+    """The controller's closed-loop run with RESETS: readings, targets, actions, outputs."""
+    return _record(speed_change_ctl, resets=RESETS)
+
+
+def _step_lines(readings: np.ndarray, targets: np.ndarray, resets: dict[int, float]) -> str:
+    """The C host test's ``step`` input: "current speed target" lines, "reset U0" lines."""
+    rows = _floats(np.column_stack([readings, targets])).splitlines(keepends=True)
+    for t in sorted(resets, reverse=True):
+        rows.insert(t, f"reset {resets[t]!r}\n")
+    return "".join(rows)
+
+
+def test_speed_change_run_exercises_state0(speed_change_ctl, speed_change_run):
+    """The recorded run catches a wrong state[0]: the current, a speed change not cleared by
+    reset, or none, would each change actions the exports are compared on."""
+    readings, targets, ref_a, _ = speed_change_run
+    ctl = speed_change_ctl
+    ctl.reset(np.zeros(1))
+    with_current = with_zero = 0
+    for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            # the speed change the first decision after a reset would see without the reset
+            stale = speed - ctl.previous_speed[0]
+            ctl.reset(np.array([RESETS[t]]))
+            s = np.array([[stale, ctl.u[0], target - speed, speed]])
+            assert ctl.q.greedy(s)[0] != ref_a[t], f"reset at cycle {t} not exercised"
+        ctl(Reading(np.array([current]), np.array([speed])), np.array([target]))
+        s = ctl.last_states.copy()
+        assert ctl.last_actions[0] == ref_a[t]
+        assert s[0, 0] == (0.0 if t == 0 or t in RESETS else speed - readings[t - 1, 1])
+        s[0, 0] = current
+        with_current += int(ctl.q.greedy(s)[0] != ref_a[t])
+        s[0, 0] = 0.0
+        with_zero += int(ctl.q.greedy(s)[0] != ref_a[t])
+    assert with_current > 20 and with_zero > 20, (with_current, with_zero)
+    assert len(np.unique(ref_a)) >= 4  # not a saturated network that always picks one action
+
+
+def test_numpy_speed_change_sequence(speed_change_ctl, speed_change_run, tmp_path):
+    readings, targets, ref_a, ref_u = speed_change_run
+    py, npz = export_numpy(speed_change_ctl, tmp_path)
+    policy = _import_loader(py).load(npz)
+    assert policy.load_signal == "speed_change"
+    assert policy.state_names == speed_change_ctl.task.config.state_names
+    assert policy.state_units == speed_change_ctl.task.config.state_units
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            policy.reset(RESETS[t])
+            assert policy.previous_speed is None
+        outputs.append(policy.step(float(current), float(speed), float(target)))
+        actions.append(policy.last_action)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+def test_numpy_speed_change_ignores_current(speed_change_ctl, speed_change_run, tmp_path):
+    """Any finite current gives the same decisions: it is not an input of this layout."""
+    readings, targets, ref_a, ref_u = speed_change_run
+    policy = _import_loader(export_numpy(speed_change_ctl, tmp_path)[0]).load()
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for t, ((_, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            policy.reset(RESETS[t])
+        outputs.append(policy.step(1e3 * (-1) ** t, float(speed), float(target)))
+        actions.append(policy.last_action)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+    with pytest.raises(ValueError, match="non-finite"):  # the documented simple rule
+        policy.step(float("nan"), 0.0, 0.0)
+
+
+def test_numpy_old_task_without_load_signal_is_current(tmp_path):
+    """Files written before "load_signal" existed lack the key: the paper's layout."""
+    ctl = _make("tanh-linear")
+    task = ctl.task.config.to_dict()
+    del task["load_signal"]
+    old = _rewrite(ctl.save(tmp_path / "new.npz"), tmp_path / "old.npz", {"task": task})
+    mod = _import_loader(export_numpy(ctl, tmp_path / "out")[0])
+    policy = mod.load(old)
+    assert policy.load_signal == "current"
+    assert policy.state_names == STATE_NAMES and policy.state_units == STATE_UNITS
+    readings, targets, ref_a, ref_u = _record(NFQController.load(old))
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for (current, speed), target in zip(readings, targets, strict=True):
+        outputs.append(policy.step(float(current), float(speed), float(target)))
+        actions.append(policy.last_action)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+def test_numpy_refuses_unknown_load_signal(tmp_path):
+    ctl = _make_speed_change("sigmoid")
+    task = {**ctl.task.config.to_dict(), "load_signal": "torque"}
+    bad = _rewrite(ctl.save(tmp_path / "ctl.npz"), tmp_path / "bad.npz", {"task": task})
+    mod = _import_loader(export_numpy(ctl, tmp_path / "out")[0])
+    with pytest.raises(mod.PolicyFileError, match="unknown load_signal 'torque'"):
+        mod.load(bad)
+
+
+def test_onnx_speed_change_metadata_and_caller_state(speed_change_ctl, speed_change_run,
+                                                      tmp_path):
+    """The model names the layout, and the state formed as export_onnx documents (speed
+    change kept by the caller, cleared at reset) gives the controller's decisions."""
+    import onnx
+    import onnxruntime as ort
+
+    (path,) = export_onnx(speed_change_ctl, tmp_path)
+    model = onnx.load(str(path))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["load_signal"] == "speed_change"
+    assert meta["state_layout"] == ("speed_change [rad/s per cycle], u [normalised], "
+                                    "error [rad/s], speed [rad/s]")
+    assert json.loads(meta["task"])["load_signal"] == "speed_change"
+    assert "speed_change [rad/s per cycle]" in model.graph.doc_string
+    assert "current" not in meta["state_layout"] + model.graph.doc_string
+    readings, targets, ref_a, ref_u = speed_change_run
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    cfg = speed_change_ctl.task.config
+    u, previous, actions, outputs = 0.0, None, [], []
+    for t, ((_, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            u, previous = RESETS[t], None
+        change = 0.0 if previous is None else speed - previous
+        previous = speed
+        state = np.array([[change, u, target - speed, speed]], dtype=np.float32)
+        _, a, du = sess.run(None, {"state": state})
+        u = min(max(u + float(du[0]), cfg.u_min), cfg.u_max)
+        actions.append(int(a[0]))
+        outputs.append(u)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+def test_onnx_current_metadata(tmp_path):
+    import onnx
+
+    (path,) = export_onnx(_make("untrained"), tmp_path)
+    model = onnx.load(str(path))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["load_signal"] == "current"
+    assert meta["state_layout"].startswith("current [A], u [normalised]")
+
+
+@pytest.fixture(scope="module")
+def speed_change_c_build(speed_change_ctl, tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("c_speed_change")
+    export_c(speed_change_ctl, d)
+    return build_host_test(d)
+
+
+def test_c_header_names_load_signal(tmp_path):
+    sc = generate_c(fold(_make_speed_change("sigmoid")), "wheel")["wheel.h"]
+    assert '#define WHEEL_LOAD_SIGNAL "speed_change"' in sc
+    assert "#define WHEEL_SPEED_CHANGE_INPUT 1" in sc
+    assert " *   [0] speed_change [rad/s per cycle]: speed change since the last decision" in sc
+    assert "[0] current" not in sc
+    cur = generate_c(fold(_make("untrained")), "wheel")["wheel.h"]
+    assert '#define WHEEL_LOAD_SIGNAL "current"' in cur
+    assert "#define WHEEL_SPEED_CHANGE_INPUT 0" in cur
+    assert " *   [0] current [A]: measured armature current I" in cur
+    assert "speed_change [" not in cur
+
+
+@needs_gcc
+def test_c_speed_change_strict_flags(tmp_path):
+    """The speed-change step (the struct's previous speed) stays clean under MCU warnings."""
+    export_c(_make_speed_change("sigmoid"), tmp_path, "left_wheel")
+    source = (tmp_path / "left_wheel.c").read_text()
+    assert "ctl->has_previous ? speed_rad_s - ctl->previous_speed : 0.0f" in source
+    subprocess.run(["gcc", *STRICT_CFLAGS, *MCU_CFLAGS, "-c", "left_wheel.c"], cwd=tmp_path,
+                   check=True, capture_output=True)
+
+
+@needs_gcc
+def test_c_speed_change_step_sequence(speed_change_ctl, speed_change_run,
+                                      speed_change_c_build):
+    readings, targets, ref_a, ref_u = speed_change_run
+    out = subprocess.run([str(speed_change_c_build), "step", "0"],
+                         input=_step_lines(readings, targets, RESETS),
+                         capture_output=True, text=True, check=True).stdout
+    arr = np.loadtxt(io.StringIO(out), ndmin=2)
+    _assert_sequence(arr[:, 0].astype(int), arr[:, 1], ref_a, ref_u)
+
+
+@needs_gcc
+def test_c_speed_change_held_cycle_keeps_previous_speed(speed_change_ctl, speed_change_run,
+                                                        speed_change_c_build):
+    """A non-finite input (here the current, which this layout does not use: one rule for
+    all) holds U and is no decision: the next speed change is from the last decision, not
+    from the held line's speed (50 rad/s off, which would change the decisions)."""
+    readings, targets, _, _ = speed_change_run
+    n = 120
+    lines = _step_lines(readings[:n], targets[:n], {}).splitlines(keepends=True)
+    held = [f"nan {float(readings[t, 1]) + 50.0!r} {float(targets[t])!r}\n" for t in range(n)]
+    lines = [x for pair in zip(lines, held, strict=True) for x in pair]  # a NaN after each
+    out = subprocess.run([str(speed_change_c_build), "step", "0"], input="".join(lines),
+                         capture_output=True, text=True, check=True).stdout
+    arr = np.loadtxt(io.StringIO(out), ndmin=2)
+    assert (arr[1::2, 0] == -1).all() and (arr[1::2, 1] == arr[0::2, 1]).all()
+    # The controller on the same readings without the held lines (open loop).
+    ctl = speed_change_ctl
+    ctl.reset(np.zeros(1))
+    ref_a, ref_u = [], []
+    for (current, speed), target in zip(readings[:n], targets[:n], strict=True):
+        ref_u.append(float(ctl(Reading(np.array([current]), np.array([speed])),
+                               np.array([target]))[0]))
+        ref_a.append(int(ctl.last_actions[0]))
+    _assert_sequence(arr[0::2, 0].astype(int), arr[0::2, 1], np.array(ref_a), np.array(ref_u))
 
 
 # --------------------------------------------------------------------------- command

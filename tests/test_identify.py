@@ -58,6 +58,15 @@ def test_the_experiment_moves_u_only_by_the_actions_and_every_cycle_is_a_transit
     assert magnitudes[2] == pytest.approx(ident.reachable_speed / 2.4)
 
 
+def test_it_measures_the_largest_speed_change_for_the_speed_change_input():
+    ident = identify(DCMotor(load="air"), SpeedTask(), seed=0)
+    largest = np.max(np.abs(np.diff(ident.trajectory.speed, axis=0)))
+    assert ident.speed_change_range == largest > 0.3 * ident.reachable_speed  # the reversal
+    assert ident.input_magnitudes("speed_change")[0] == pytest.approx(0.5 * largest)
+    assert ident.input_magnitudes()[0] == pytest.approx(0.5 * ident.current_range)
+    assert ident.to_dict()["speed_change_range_rad_s"] == largest
+
+
 def test_advice_on_the_cycle_time():
     slow = identify(DCMotor(load_motor("magmotor-c40-flywheel").params, load="heavy"),
                     SpeedTask(), seed=0)

@@ -292,6 +292,9 @@ def test_a_logs_header_gives_train_the_band_the_run_controlled_to():
     read = log_task(header, rows)
     assert (read.cycle_time, read.target_limit, read.time_constant) == (0.02, 80.0, 0.5)
     np.testing.assert_allclose(read.input_magnitudes[[0, 2]], [2.0, 40.0])
+    changes = {**header, "task": SpeedTaskConfig(load_signal="speed_change").to_dict()}
+    changes["identification"] = {**header["identification"], "speed_change_range_rad_s": 12.0}
+    assert log_task(changes, rows).input_magnitudes[0] == 6.0  # half the change's range
     bare = log_task({}, rows)  # a log from elsewhere: the paper's task, the data's span
     assert bare.task.band == 5.0 and bare.input_magnitudes is None and bare.target_limit == 2.0
     assert bare.time_constant == 0.0

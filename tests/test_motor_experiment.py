@@ -88,12 +88,17 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
                                    eval_tasks=3, curve_seeds=0)
     s = setup(config)
     assert s.recipe.episodes == 3  # 1.5 x 6 episodes spread over three loads
+    assert s.task.load_signal == "speed_change"  # the current cannot tell the loads apart
+    assert setup(MotorExperimentConfig(loads=("floor",))).task.load_signal == "current"
     metrics = run_motor_experiment(tmp_path, config)
     scored = set(metrics["controllers"]["nfq"])
     assert {"air", "floor", "heavy", "floor-heavy"} == scored  # the held-out load
     assert metrics["trained_on"] == "air+floor+heavy"
     log = read_log(tmp_path / "transitions.parquet")
     assert set(log.column("motor")) == {0, 1, 2}  # one motor per load, one network
+    assert log.state_names[0] == "speed_change"
+    assert NFQController.load(tmp_path / "controller.npz").task.config.speed_change_input
+    assert metrics["identification"]["speed_change_range_rad_s"] > 0
 
 
 def test_the_learning_curve_seeds_learned_in_a_second_process_equal_their_own_runs(tmp_path):

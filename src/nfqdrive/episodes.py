@@ -14,6 +14,7 @@ Conventions (n motors, T decisions):
   returned at the end of that cycle, so readings have T + 1 rows;
 - an integrating controller's state s_t = (I_t, U_{t-1}, E_t = w*_t - w_t, w_t) holds the
   input it sent the cycle before (``u_before`` for t = 0); its action a_t moved U by dU[a_t];
+  with the speed change as the load signal, I_t is w_t - w_{t-1} (0 at t = 0);
 - s'_t = (I_{t+1}, U_t, w*_t - w_{t+1}, w_{t+1}): the next state measured against the same
   target, so the last transition of an episode is complete too; the cost is the task's cost
   of s' (the state the action leads to).
@@ -21,7 +22,8 @@ Conventions (n motors, T decisions):
 A transition is made only where it is exactly what the plant saw: the cycle is ``valid`` (the
 fixed-rate runtime clears it when a decision was not the controller's or a reading was lost),
 both readings are finite, the controller reported an action, and the input sent is the one
-that action gives, ``u_t == clip(U_{t-1} + dU[a_t])``.
+that action gives, ``u_t == clip(U_{t-1} + dU[a_t])`` (and, with the speed change as the
+load signal, decision t - 1 was valid too, so the change spans one cycle).
 """
 
 from __future__ import annotations
@@ -238,23 +240,24 @@ def run(
 def make_transitions(
     task: SpeedTask,
     *,
-    current: np.ndarray,
+    load_input: np.ndarray,
     u_previous: np.ndarray,
     speed: np.ndarray,
     actions: np.ndarray,
-    next_current: np.ndarray,
+    next_load_input: np.ndarray,
     u: np.ndarray,
     next_speed: np.ndarray,
     target: np.ndarray,
 ) -> Transitions:
     """The task's transitions from motor records, one row per entry (1-D arrays of equal length).
 
-    s = (I, U_prev, target - w, w), a, c = task.cost(s'), s' = (I', U, target - w', w');
-    currents in A, speeds and targets in rad/s, inputs normalised. Not terminal: the speed
+    s = (L, U_prev, target - w, w), a, c = task.cost(s'), s' = (L', U, target - w', w'), with L
+    the task's load signal (:meth:`SpeedTask.load_input`: current in A, or speed change in
+    rad/s per cycle); speeds and targets in rad/s, inputs normalised. Not terminal: the speed
     task never ends.
     """
-    states = task.state_from(current, u_previous, target, speed)
-    next_states = task.state_from(next_current, u, target, next_speed)
+    states = task.state_from(load_input, u_previous, target, speed)
+    next_states = task.state_from(next_load_input, u, target, next_speed)
     return Transitions(states, actions, task.cost(next_states), next_states,
                        np.zeros(len(states), dtype=bool))
 
@@ -293,13 +296,21 @@ def transitions(trajectory: Trajectory, task: SpeedTask) -> MadeTransitions:
     explained = np.abs(np.clip(u_prev + delta, task.config.u_min, task.config.u_max) - tr.u)
     finite = np.isfinite(tr.speed) & np.isfinite(tr.current)
     keep = (tr.valid[:, None] & known & (explained <= 1e-9) & finite[:-1] & finite[1:])
+    if task.config.speed_change_input:
+        # the speed change a controller saw spans one decision only if the decision before
+        # was its own too (a run's first decision sees none: 0)
+        before_ok = np.ones_like(keep)
+        before_ok[1:] = tr.valid[:-1, None] & finite[1:-1]
+        keep &= before_ok
     step, motor = np.nonzero(keep)
     dropped = int(keep.size - step.size)
     if step.size == 0:
         return MadeTransitions(None, step, motor, dropped)
+    speed, next_speed = tr.speed[step, motor], tr.speed[step + 1, motor]
+    speed_before = np.where(step > 0, tr.speed[np.maximum(step - 1, 0), motor], speed)
     made = make_transitions(
-        task, current=tr.current[step, motor], u_previous=u_prev[step, motor],
-        speed=tr.speed[step, motor], actions=tr.actions[step, motor],
-        next_current=tr.current[step + 1, motor], u=tr.u[step, motor],
-        next_speed=tr.speed[step + 1, motor], target=tr.target[step, motor])
+        task, load_input=task.load_input(tr.current[step, motor], speed, speed_before),
+        u_previous=u_prev[step, motor], speed=speed, actions=tr.actions[step, motor],
+        next_load_input=task.load_input(tr.current[step + 1, motor], next_speed, speed),
+        u=tr.u[step, motor], next_speed=next_speed, target=tr.target[step, motor])
     return MadeTransitions(made, step, motor, dropped)

@@ -38,6 +38,11 @@ MotorsOpt = Annotated[int | None, typer.Option(
 LoadOpt = Annotated[str, typer.Option(
     "--load", help="Simulated load per motor, comma-separated, or one for all: air (wheel in "
     "the air), floor (robot on the floor), heavy. Only for --plant sim.")]
+LoadSignalOpt = Annotated[str | None, typer.Option(
+    "--load-signal", help="The state's first input: 'current' (the measured current, A: the "
+    "paper) or 'speed-change' (the speed change since the last cycle, rad/s: it tells loads "
+    "apart, which the current cannot). Default: speed-change when --load names several "
+    "loads, else current.")]
 SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Seeds every random draw (targets, "
                                       "exploration, the network, a simulated plant's noise).")]
 CycleOpt = Annotated[float | None, typer.Option(
@@ -627,3 +632,15 @@ def out_dir(path: Path, option: str = "--out") -> Path:
     if path.exists() and not path.is_dir():
         raise typer.BadParameter(f"{path} exists and is not a directory", param_hint=option)
     return path
+
+
+def pick_load_signal(option: str | None, load: str) -> str:
+    """The task's ``load_signal`` from ``--load-signal`` (default: by the loads ``--load``
+    names), or a BadParameter."""
+    if option is None:
+        return "speed_change" if len(set(load.split(","))) > 1 else "current"
+    signal = option.replace("-", "_")
+    if signal not in ("current", "speed_change"):
+        raise typer.BadParameter(f"must be 'current' or 'speed-change', got {option!r}",
+                                 param_hint="--load-signal")
+    return signal

@@ -35,8 +35,9 @@ def export_command(
 ) -> None:
     """Export a learned speed controller for deployment without nfqdrive.
 
-    Every export takes the state (current I in A, integrated output U normalised,
-    error E = target - speed in rad/s, speed in rad/s), picks argmin_a Q (ties: lowest
+    Every export takes the state (the controller's load signal: current I in A, or the speed
+    change since the last cycle in rad/s; integrated output U normalised, error E = target -
+    speed in rad/s, speed in rad/s), picks argmin_a Q (ties: lowest
     index) and integrates U <- clip(U + dU(a), u_min, u_max), deciding as NFQController does.
     A corrupt, truncated or other-version controller file is refused (exit code 2).
     """

@@ -21,6 +21,7 @@ from nfqdrive.cli.common import (
     DriverConfigOpt,
     LiveView,
     LoadOpt,
+    LoadSignalOpt,
     MotorsOpt,
     NoLimitsOpt,
     PlantOpt,
@@ -44,6 +45,7 @@ from nfqdrive.cli.common import (
     out_dir,
     out_file,
     parse_levels,
+    pick_load_signal,
     recipe_from,
     stop_at_failed_round,
 )
@@ -250,6 +252,7 @@ def collect(
     band: BandOpt = None,
     motors: MotorsOpt = None,
     load: LoadOpt = "air",
+    load_signal: LoadSignalOpt = None,
     seed: SeedOpt = 0,
     cycle_time: CycleOpt = None,
     timeout: TimeoutOpt = None,
@@ -310,8 +313,10 @@ def collect(
                                  "rate)", param_hint="--fast")
     recipe = recipe_from(config)
     streams = Streams.from_seed(seed)
+    signal = pick_load_signal(load_signal, load)
     controller = _controller(policy, SpeedTaskConfig(band=band if band is not None else
-                                                     SpeedTaskConfig().band),
+                                                     SpeedTaskConfig().band,
+                                                     load_signal=signal),
                              epsilon, streams.exploration)
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config)
@@ -363,7 +368,8 @@ def collect(
                 limit = _target_limit(max_target, ident.reachable_speed, recipe.target_fraction)
                 first = ident.trajectory.decisions
                 if policy == "steer" and band is None:  # steer by the drive's own band
-                    controller = SteeringDriver(SpeedTaskConfig(band=ident.band()),
+                    controller = SteeringDriver(SpeedTaskConfig(band=ident.band(),
+                                                                load_signal=signal),
                                                 rng=streams.exploration, epsilon=epsilon)
                 log.update_metadata({"target_limit_rad_s": limit,
                                      # what the run controls to; random driving has none
@@ -416,6 +422,7 @@ def learn(
     config: ConfigOpt = None,
     motors: MotorsOpt = None,
     load: LoadOpt = "air",
+    load_signal: LoadSignalOpt = None,
     cycle_time: CycleOpt = None,
     timeout: TimeoutOpt = None,
     driver_config: DriverConfigOpt = None,
@@ -452,7 +459,8 @@ def learn(
                                  "give a new directory, or move those away first",
                                  param_hint="--out")
     recipe = recipe_from(config)
-    task = None if band is None else SpeedTaskConfig(band=band)
+    signal = pick_load_signal(load_signal, load)
+    task = None if band is None else SpeedTaskConfig(band=band, load_signal=signal)
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config)
     results: list = []
@@ -467,7 +475,8 @@ def learn(
         else:
             loop_config = _loop_config(cycle_time, the_plant, realtime, speed_limit,
                                        current_limit, no_limits)
-            learning_task = SpeedTask(recipe.learning_task(task or SpeedTaskConfig()))
+            learning_task = SpeedTask(recipe.learning_task(
+                task or SpeedTaskConfig(load_signal=signal)))
             # the decisions cost what the learning network's will
             stand_in = NFQController(start_network(learning_task, recipe, 0), learning_task)
             check_pace(the_plant, stand_in, period, given=cycle_time is not None,
@@ -484,7 +493,7 @@ def learn(
         try:
             result = learn_controller(
                 the_plant, task, recipe, seed=seed, target_limit=max_target,
-                log_path=out / "transitions.parquet",
+                load_signal=signal, log_path=out / "transitions.parquet",
                 log_metadata={"plant": described, "recipe": recipe.to_dict()},
                 collector=collector, progress=None if quiet else (
                     lambda e, n: typer.echo(f"episode {e}/{n}") if e % 10 == 0 else None))

@@ -44,10 +44,13 @@ class SpeedControlEnv(gym.Env):
     ## Observation
     | index | quantity | unit (raw) | range (raw) |
     |---|---|---|---|
-    | 0 | armature current I | A | [-current_limit, current_limit] (+ noise) |
+    | 0 | armature current I (the task's load signal) | A | [-current_limit, current_limit] |
     | 1 | integrated output U (the input held before this step) | normalised | [u_min, u_max] |
     | 2 | error E = target - speed | rad/s | about +-2.2 x max speed |
     | 3 | wheel speed w | rad/s | about +-1.2 x max speed |
+
+    With ``task.load_signal == "speed_change"`` index 0 is instead the speed change since the
+    last step, w_t - w_{t-1} in rad/s per step (0 after ``reset``), within +-2 x 1.2 x max speed.
 
     ``observation="nominal"`` divides each by the NFQ network's nominal input scale
     (:data:`~nfqdrive.control.nfq_controller.NOMINAL_INPUT_SCALE`: 5 A, 0.5, 50 rad/s,
@@ -113,10 +116,11 @@ class SpeedControlEnv(gym.Env):
         self._scale = (NOMINAL_INPUT_SCALE[:4] if observation == "nominal"
                        else np.ones(4)).astype(np.float32)
         speed_limit = 1.2 * self.params.max_speed
-        high = np.array([self.params.current_limit + 1.0, config.u_max, 2 * speed_limit,
-                         speed_limit], dtype=np.float32)
-        low = np.array([-self.params.current_limit - 1.0, config.u_min, -2 * speed_limit,
-                        -speed_limit], dtype=np.float32)
+        signal = (2 * speed_limit if config.speed_change_input
+                  else self.params.current_limit + 1.0)
+        high = np.array([signal, config.u_max, 2 * speed_limit, speed_limit], dtype=np.float32)
+        low = np.array([-signal, config.u_min, -2 * speed_limit, -speed_limit],
+                       dtype=np.float32)
         self.observation_space = spaces.Box(low=low / self._scale, high=high / self._scale,
                                             dtype=np.float32)
         self.action_space = spaces.Discrete(self.task.n_actions)
@@ -165,8 +169,9 @@ class SpeedControlEnv(gym.Env):
         if self._reading is None:
             raise RuntimeError("call reset() before step()")
         self._u = self.task.integrate(self._u, np.array([int(action)]))
+        speed_before = self._state[:, 3].copy()
         self._reading = self.motor.step(self._u)
-        self._state = self.task.state(self._reading, self._u, self._target)
+        self._state = self.task.state(self._reading, self._u, self._target, speed_before)
         cost = float(self.task.cost(self._state)[0])
         return self._observation(), -cost, False, False, {"target": float(self._target[0]),
                                                           "u": float(self._u[0])}

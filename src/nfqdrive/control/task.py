@@ -1,6 +1,10 @@
 """The speed-control task of the paper's section II: state (I, U, E, w), actions dU, eq. (2).
 
-This module is the only place that knows the paper's cost function (eq. 2) and state layout.
+This module is the only place that knows the paper's cost function (eq. 2) and the state's
+layout. The state's first input carries the load: the paper's armature current I, or -- for
+one controller over several loads -- the last cycle's speed change w_t - w_{t-1}. At a given
+(U, w) the current is the same on every load (the armature equation), while the speed change
+differs with the load's inertia and friction (docs/motors.md, pooled loads).
 """
 
 from __future__ import annotations
@@ -12,9 +16,15 @@ import numpy as np
 
 from nfqdrive.plants.protocol import Reading
 
-#: Names and units of the state columns, in order.
+#: Names and units of the state columns, in order (the paper's layout).
 STATE_NAMES = ("current", "u", "error", "speed")
 STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
+#: The state's first input for each :attr:`SpeedTaskConfig.load_signal`: (name, unit, meaning).
+LOAD_SIGNALS = {
+    "current": ("current", "A", "measured armature current I"),
+    "speed_change": ("speed_change", "rad/s per cycle",
+                     "speed change since the last cycle, w_t - w_(t-1)"),
+}
 
 
 @dataclass(frozen=True)
@@ -38,8 +48,14 @@ class SpeedTaskConfig:
     ``step_cost * inband_cost * (E / band)**2`` instead of nothing (0 = eq. (2) exactly). It
     makes the band's centre cheaper than its edge, where sensor noise and drift push the speed
     out; the evaluation still counts steps outside the band."""
+    load_signal: str = "current"
+    """The state's first input: ``"current"``, the measured armature current I in A (the
+    paper), or ``"speed_change"``, the speed change since the last decision w_t - w_{t-1} in
+    rad/s per cycle (0 at a controller's first decision after ``reset``), which tells loads
+    apart where the current cannot."""
     state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
-    """Names of the state columns (I in A, U normalised, E and w in rad/s)."""
+    """Names of the state columns (the first by :attr:`load_signal`; U normalised, E and w in
+    rad/s)."""
 
     def __post_init__(self) -> None:
         if len(self.action_values) == 0:
@@ -58,6 +74,21 @@ class SpeedTaskConfig:
             )
         if not (math.isfinite(self.inband_cost) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"inband_cost must be in [0, 1), got {self.inband_cost}")
+        if self.load_signal not in LOAD_SIGNALS:
+            raise ValueError(f"load_signal must be one of {sorted(LOAD_SIGNALS)}, got "
+                             f"{self.load_signal!r}")
+        object.__setattr__(self, "state_names",
+                           (LOAD_SIGNALS[self.load_signal][0], *STATE_NAMES[1:]))
+
+    @property
+    def state_units(self) -> tuple[str, ...]:
+        """Units of the state columns, in order."""
+        return (LOAD_SIGNALS[self.load_signal][1], *STATE_UNITS[1:])
+
+    @property
+    def speed_change_input(self) -> bool:
+        """True when the state's first input is the speed change, not the current."""
+        return self.load_signal == "speed_change"
 
     def to_dict(self) -> dict:
         """JSON-able dict of the init fields."""
@@ -92,17 +123,30 @@ class SpeedTask:
         """Number of integrating actions."""
         return int(self.action_values.size)
 
-    def state(self, reading: Reading, u: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """The controller's input (I [A], U [normalised], E = w_d - w [rad/s], w [rad/s]),
-        shape (n_motors, 4)."""
-        return self.state_from(reading.current, u, target, reading.speed)
+    def state(self, reading: Reading, u: np.ndarray, target: np.ndarray,
+              previous_speed: np.ndarray | None = None) -> np.ndarray:
+        """The controller's input (load signal, U [normalised], E = w_d - w [rad/s],
+        w [rad/s]), shape (n_motors, 4). ``previous_speed``: the speed the controller saw at
+        its last decision, rad/s (None at its first: the speed change is then 0)."""
+        speed = np.asarray(reading.speed, dtype=float)
+        before = speed if previous_speed is None else previous_speed
+        return self.state_from(self.load_input(reading.current, speed, before), u, target,
+                               speed)
+
+    def load_input(self, current: np.ndarray, speed: np.ndarray,
+                   previous_speed: np.ndarray) -> np.ndarray:
+        """The state's first input from the current (A), the speed (rad/s) and the speed at
+        the decision before (rad/s): the current, or ``speed - previous_speed``."""
+        if self.config.speed_change_input:
+            return np.asarray(speed, dtype=float) - previous_speed
+        return np.asarray(current, dtype=float)
 
     @staticmethod
-    def state_from(current: np.ndarray, u: np.ndarray, target: np.ndarray,
+    def state_from(load_input: np.ndarray, u: np.ndarray, target: np.ndarray,
                    speed: np.ndarray) -> np.ndarray:
-        """States (I [A], U [normalised], E = target - w [rad/s], w [rad/s]) from 1-D arrays
-        of equal length, shape (N, 4): the one place the state's layout is written."""
-        return np.column_stack([current, u, np.asarray(target) - speed, speed])
+        """States (load signal, U [normalised], E = target - w [rad/s], w [rad/s]) from 1-D
+        arrays of equal length, shape (N, 4): the one place the state's layout is written."""
+        return np.column_stack([load_input, u, np.asarray(target) - speed, speed])
 
     def integrate(self, u: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """U_t = clip(U_{t-1} + dU[action], u_min, u_max) for action indices ``actions``."""

@@ -103,13 +103,13 @@ def setup(config: MotorExperimentConfig) -> Setup:
         band = config.band
     names = config.eval_loads if config.eval_loads is not None else params.load_names
     evaluated = tuple(params.load(name) for name in names)
-    recipe = config.recipe
-    if len(loads) > 1:
-        evaluated += (held_out_load(loads),)
+    recipe, signal = config.recipe, "current"
+    if len(loads) > 1:  # the current cannot tell loads apart, the speed change can (task.py)
+        evaluated, signal = (*evaluated, held_out_load(loads)), "speed_change"
         episodes = max(config.recipe.episodes_per_fit,
                        round(config.recipe.episodes * config.pooled_budget / len(loads)))
         recipe = dataclasses.replace(recipe, episodes=episodes)
-    return Setup(params, SpeedTaskConfig(band=band), loads, evaluated, recipe)
+    return Setup(params, SpeedTaskConfig(band=band, load_signal=signal), loads, evaluated, recipe)
 
 
 def held_out_load(loads: tuple[LoadCondition, ...]) -> LoadCondition:

@@ -1,8 +1,10 @@
 """Deploy a learned speed controller: a NumPy module, an ONNX graph, or plain C for firmware.
 
 Each export reproduces :class:`~nfqdrive.control.nfq_controller.NFQController`'s greedy
-decisions for the same controller file: state (I [A], U, E = target - speed [rad/s],
-speed [rad/s]), action argmin_a Q (ties: lowest index), output U <- clip(U + dU[a]).
+decisions for the same controller file: state (load signal -- the current I [A], or the speed
+change since the last cycle [rad/s] for a controller learned over several loads -- U,
+E = target - speed [rad/s], speed [rad/s]), action argmin_a Q (ties: lowest index), output
+U <- clip(U + dU[a]).
 See docs/export.md for how to call each one and what agreement is guaranteed.
 """
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import textwrap
 from importlib import resources
 from pathlib import Path
 from string import Template
@@ -11,7 +12,6 @@ from string import Template
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
-from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
 from nfqdrive.export.network import FoldedPolicy, fingerprint, fold
 
 #: Flags the generated code is tested with (and must stay warning-free under).
@@ -54,13 +54,48 @@ def _vector(name: str, v: np.ndarray, comment: str) -> str:
             f"{_array(v)}\n}};")
 
 
-# What each state column is, beside nfqdrive's names and units (task.STATE_NAMES/UNITS).
+# What each state column is, beside the task's names and units (SpeedTaskConfig.state_names,
+# .state_units). Column 0 depends on the controller's load signal, and the C step forms it
+# from different inputs: the current argument, or the speed and the struct's memory of the
+# speed at the previous step.
+_LOAD_MEANING = {
+    "current": "measured armature current I (the current_a argument)",
+    "speed_change": ("speed change since the last decision (speed_rad_s minus the struct's "
+                     "previous_speed; 0 at the first step after reset)"),
+}
 _STATE_MEANING = (
-    "measured armature current I",
     "integrated output U before this cycle's step (the struct's u)",
     "speed error E = target - speed",
     "measured wheel speed",
 )
+# NAME_step's line(s) forming state[0], per load signal (4 spaces: the function body).
+_LOAD_INPUT = {
+    "current": "    state[0] = current_a; /* A */",
+    "speed_change": (
+        "    /* rad/s per cycle since the last decision, 0 at the first after reset; current_a\n"
+        "     * is not an input of this controller (only checked to be finite above) */\n"
+        "    state[0] = ctl->has_previous ? speed_rad_s - ctl->previous_speed : 0.0f;"),
+}
+# The header's note on NAME_step, per load signal.
+_STEP_NOTE = {
+    "current": " * This controller's state[0] is current_a.",
+    "speed_change": (
+        " * This controller's state[0] is the speed change since the previous decision\n"
+        " * (ctl->previous_speed; reset clears it, so the first step after reset sees 0), not\n"
+        " * the current: current_a only has to be finite."),
+}
+
+
+def _state_layout(policy: FoldedPolicy) -> str:
+    """The header's state-layout lines, "[i] name [unit]: meaning", wrapped to 90 columns."""
+    meanings = (_LOAD_MEANING[policy.load_signal], *_STATE_MEANING)
+    lines = []
+    for i, (nm, un, what) in enumerate(zip(policy.state_names, policy.state_units, meanings,
+                                           strict=True)):
+        lines += textwrap.wrap(f"[{i}] {nm} [{un}]: {what}", width=90,
+                               initial_indent=" *   ", subsequent_indent=" *       ")
+    return "\n".join(lines)
+
 
 _TANH_DEF = """
 /* tanh from one expf: exact at the limits (expf overflow gives 1 - 0, underflow -1) and
@@ -72,8 +107,6 @@ static float nfq_tanh(float x)
 """
 
 
-
-
 def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
                version: str = "") -> dict[str, str]:
     """Source text of ``NAME.h``, ``NAME.c`` and ``NAME_host_test.c`` for a folded policy."""
@@ -82,7 +115,8 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
     h0 = sizes[0]
     weights = [
         _matrix("w_state", policy.w_state.astype(np.float32),
-                "first layer on the state (I, U, E, speed), folded with the input scaling"),
+                f"first layer on the state ({', '.join(policy.state_names)}), folded with the "
+                "input scaling"),
         _matrix("bias_per_action", policy.bias_per_action.astype(np.float32),
                 "first layer bias for each action: the dU input folded in"),
     ]
@@ -122,9 +156,7 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         q_expr = f"(1.0f / (1.0f + expf(-z))) / {ts}"
     else:
         q_expr = f"z / {ts}"
-    layout = "\n".join(
-        f" *   [{i}] {nm:8s} {un:10s} {what}" for i, (nm, un, what) in enumerate(
-            zip(STATE_NAMES, STATE_UNITS, _STATE_MEANING, strict=True)))
+    layout = _state_layout(policy)
     acts = ", ".join(f"[{i}] {v:+g}" for i, v in enumerate(policy.action_values))
     summary = "-".join(map(str, [4, *sizes])) + " (state inputs, tanh hidden units, " + (
         f"{policy.output} output)")
@@ -138,6 +170,11 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         "weights": "\n\n".join(weights), "h0": h0, "declarations": "\n".join(decls),
         "body": "\n".join(body), "q_expr": q_expr,
         "tanh_def": _TANH_DEF if policy.rest else "",
+        "load_signal": policy.load_signal,
+        "speed_change": int(policy.load_signal == "speed_change"),
+        "load_input": _LOAD_INPUT[policy.load_signal],
+        "step_note": _STEP_NOTE[policy.load_signal],
+        "state_line": " ".join(policy.state_names),
     }
     return {
         f"{name}.h": _template("policy.h.in").substitute(subs),

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
-from nfqdrive.control.task import STATE_NAMES
+from nfqdrive.control.task import LOAD_SIGNALS, STATE_NAMES, SpeedTaskConfig
 
 # (s, a, c) with act(p) = a * tanh(s * p) + c: the sigmoid is 0.5 * tanh(p / 2) + 0.5 exactly.
 _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
@@ -19,7 +19,10 @@ _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
 class FoldedPolicy:
     """The greedy policy of an :class:`NFQController` rewritten for cheap evaluation.
 
-    Evaluation for one state s = (I [A], U, E [rad/s], w [rad/s]) and action index a::
+    Evaluation for one state s = (load signal, U, E [rad/s], w [rad/s]) and action index a,
+    where the load signal is the task's (:attr:`load_signal`: the current I in A, or the speed
+    change since the last decision in rad/s per cycle); the network only sees the number, so
+    folding does not depend on the layout, but whoever forms s must::
 
         h = tanh(w_state @ s + bias_per_action[a])        # first layer
         h = tanh(W @ h + b)   for (W, b) in rest[:-1]      # further hidden layers
@@ -33,14 +36,16 @@ class FoldedPolicy:
     increasing this equals argmin_a Q without the sigmoid's rounding to 1.0 far from 0.
 
     Attributes:
-        w_state: First-layer weights on the 4 state inputs, shape (h1, 4), float64.
+        w_state: First-layer weights on the 4 state inputs (:attr:`state_names`), shape
+            (h1, 4), float64.
         bias_per_action: First-layer bias for each action, shape (n_actions, h1), float64.
         rest: ``((W (out, in), b (out,)), ...)`` of the later layers, float64.
         output: "sigmoid" or "linear": the output unit of the network.
         target_scale: Network output = target_scale * Q (Q in cost units), > 0.
         action_values: dU of each action (normalised amplifier input per cycle), (n_actions,).
         u_min, u_max: Limits of the integrated output U (normalised).
-        task: The controller's task configuration as a JSON-able dict.
+        task: The controller's task configuration as a JSON-able dict
+            (``SpeedTaskConfig.to_dict()``; it names the load signal).
     """
 
     w_state: np.ndarray
@@ -59,6 +64,32 @@ class FoldedPolicy:
         return int(self.action_values.shape[0])
 
     @property
+    def task_config(self) -> SpeedTaskConfig:
+        """:attr:`task` as a :class:`SpeedTaskConfig` (a dict without "load_signal", as
+        written before that key existed, means the current)."""
+        return SpeedTaskConfig.from_dict(self.task)
+
+    @property
+    def load_signal(self) -> str:
+        """The state's first input: "current" (A) or "speed_change" (rad/s per cycle)."""
+        return self.task_config.load_signal
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the 4 state columns, in order (the first by :attr:`load_signal`)."""
+        return self.task_config.state_names
+
+    @property
+    def state_units(self) -> tuple[str, ...]:
+        """Units of the 4 state columns, in order."""
+        return self.task_config.state_units
+
+    @property
+    def load_meaning(self) -> str:
+        """What the first state column is, in words (task.LOAD_SIGNALS)."""
+        return LOAD_SIGNALS[self.load_signal][2]
+
+    @property
     def layer_sizes(self) -> list[int]:
         """Units per layer after the 4 state inputs, e.g. [10, 10, 1]."""
         return [self.w_state.shape[0]] + [w.shape[0] for w, _ in self.rest]
@@ -66,7 +97,7 @@ class FoldedPolicy:
     def preactivation(self, states: np.ndarray, dtype: Any = np.float64) -> np.ndarray:
         """z for every (state, action), shape (N, n_actions), computed in ``dtype``.
 
-        ``states`` has shape (N, 4) in the units of the class docstring.
+        ``states`` has shape (N, 4), laid out as :attr:`state_names` in :attr:`state_units`.
         """
         x = np.asarray(states, dtype=dtype)
         h = (x @ self.w_state.T.astype(dtype))[:, None, :] + self.bias_per_action.astype(dtype)

@@ -1,4 +1,8 @@
-"""ONNX export: the greedy policy as one graph, states (N, 4) in, Q-values, action and dU out."""
+"""ONNX export: the greedy policy as one graph, states (N, 4) in, Q-values, action and dU out.
+
+The graph is stateless: the caller forms the state, including its first column by the
+controller's load signal (named in the model's metadata), and integrates U.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,6 @@ from typing import Any
 import numpy as np
 
 from nfqdrive.control.nfq_controller import CONTROLLER_KIND, CONTROLLER_VERSION, NFQController
-from nfqdrive.control.task import STATE_NAMES, STATE_UNITS
 from nfqdrive.export.network import FoldedPolicy, fingerprint, fold
 
 #: Opset 17 / IR 8 (ONNX 1.12, 2022): every op used here exists there unchanged, and runtimes
@@ -31,6 +34,22 @@ def _require_onnx() -> Any:
             "the ONNX export needs the 'onnx' package: pip install 'nfqdrive[export]'"
         ) from exc
     return onnx
+
+
+# How the caller forms state[0] beyond LOAD_SIGNALS' one-line meaning: the speed change needs
+# the caller to remember the speed of its previous decision, which the graph cannot.
+_FORMED_BY = {
+    "current": "",
+    "speed_change": (" (the caller keeps the speed of its previous decision; 0 at the first "
+                     "decision after a reset)"),
+}
+
+
+def state_layout(policy: FoldedPolicy) -> str:
+    """The input's columns as "name [unit], ...", e.g. "speed_change [rad/s per cycle], u
+    [normalised], error [rad/s], speed [rad/s]" (the model's ``state_layout`` metadata)."""
+    return ", ".join(f"{nm} [{un}]" for nm, un in zip(policy.state_names, policy.state_units,
+                                                     strict=True))
 
 
 def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
@@ -69,7 +88,7 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
          OUTPUT_DU, axis=0)
 
     n = policy.n_actions
-    layout = ", ".join(f"{nm} [{un}]" for nm, un in zip(STATE_NAMES, STATE_UNITS, strict=True))
+    layout = state_layout(policy)
     graph = helper.make_graph(
         nodes, "nfq_greedy_policy",
         [helper.make_tensor_value_info(INPUT, TensorProto.FLOAT, ["N", 4])],
@@ -78,8 +97,9 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
          helper.make_tensor_value_info(OUTPUT_DU, TensorProto.FLOAT, ["N"])],
         initializer=inits,
         doc_string=(
-            f"Greedy NFQ speed policy. Input {INPUT} (N, 4) float32: {layout}; E = target - "
-            f"speed. Outputs {OUTPUT_Q} (N, {n}) Q in cost units (lower is better), "
+            f"Greedy NFQ speed policy. Input {INPUT} (N, 4) float32: {layout}; "
+            f"{policy.state_names[0]} = {policy.load_meaning}{_FORMED_BY[policy.load_signal]}; "
+            f"E = target - speed. Outputs {OUTPUT_Q} (N, {n}) Q in cost units (lower is better), "
             f"{OUTPUT_ACTION} (N,) int64 argmin (ties: lowest index), {OUTPUT_DU} (N,) dU. "
             f"The caller integrates U <- clip(U + dU, {policy.u_min}, {policy.u_max})."),
     )
@@ -91,6 +111,7 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
         "nfqdrive.kind": CONTROLLER_KIND,
         "nfqdrive.version": str(CONTROLLER_VERSION),
         "state_layout": layout,
+        "load_signal": policy.load_signal,
         "action_values": json.dumps(policy.action_values.tolist()),
         "u_min": repr(policy.u_min),
         "u_max": repr(policy.u_max),
@@ -105,11 +126,17 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
 def export_onnx(controller: NFQController, out_dir: Path, name: str = "nfq_policy") -> list[Path]:
     """Write ``OUT_DIR/NAME.onnx``: the controller's greedy policy as one ONNX graph.
 
-    Input ``state``: float32 (N, 4) = (I [A], U [normalised], E = target - speed [rad/s],
-    speed [rad/s]). Outputs ``q_values`` float32 (N, n_actions) in cost units, ``action``
-    int64 (N,) = argmin (ties: lowest index) and ``du`` float32 (N,) = dU of that action. The
-    integrator U <- clip(U + du, u_min, u_max) stays with the caller (u_min, u_max and the
-    task are in the model's metadata). Returns the paths written.
+    Input ``state``: float32 (N, 4) = (load signal, U [normalised], E = target - speed
+    [rad/s], speed [rad/s]). The caller forms state[0] by the controller's layout
+    (``task.load_signal``, also in the metadata ``load_signal`` and ``state_layout``): the
+    measured current in A for "current"; for "speed_change" the speed minus the speed at the
+    caller's previous decision, rad/s per cycle, 0 at the first decision after a reset (the
+    graph is stateless, so that memory stays with the caller, like U).
+
+    Outputs ``q_values`` float32 (N, n_actions) in cost units, ``action`` int64 (N,) =
+    argmin (ties: lowest index) and ``du`` float32 (N,) = dU of that action. The integrator
+    U <- clip(U + du, u_min, u_max) stays with the caller (u_min, u_max and the task are in
+    the model's metadata). Returns the paths written.
     """
     from nfqdrive import __version__
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from nfqdrive import episodes
-from nfqdrive.control.task import STATE_NAMES, SpeedTask, SpeedTaskConfig
+from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.data import TransitionLog
 from nfqdrive.episodes import Start, Trajectory
 from nfqdrive.nfq import Transitions
@@ -124,11 +124,11 @@ def open_log(path: str | os.PathLike[str], task: SpeedTaskConfig, *, cycle_time:
              mode: str = "x", **extra: Any) -> TransitionLog:
     """A transition log whose header says what ``train`` needs: the task (action set, band,
     cost), the cycle time, the training target range and the cost convention."""
-    return TransitionLog(path, STATE_NAMES, task.action_values, mode=mode, metadata={
+    return TransitionLog(path, task.state_names, task.action_values, mode=mode, metadata={
         "plant": plant, "task": task.to_dict(), "cycle_time_s": float(cycle_time),
         "target_limit_rad_s": float(target_limit), "episode_cycles": int(episode_cycles),
         "cost": COST_CONVENTION,
-        "units": {"current": "A", "u": "normalised", "error": "rad/s", "speed": "rad/s"},
+        "units": dict(zip(task.state_names, task.state_units, strict=True)),
         "ids": "episode, step = cycle in the episode, motor = motor index",
         **extra,
     })

@@ -73,11 +73,13 @@ class GrowingBatch:
                  seed: int = 0, target_limit: float | None = None,
                  log_path: str | os.PathLike[str] | None = None,
                  log_metadata: dict[str, Any] | None = None,
-                 collector: collection.Collector = collection.in_process) -> None:
+                 collector: collection.Collector = collection.in_process,
+                 load_signal: str = "current") -> None:
         self.plant, self.recipe, self.collector, self.seed = plant, recipe, collector, seed
         self.streams = streams = collection.Streams.from_seed(seed)
         self.cycle_time = cycle_time = float(plant.cycle_time)
-        probe = SpeedTask(recipe.learning_task(task if task is not None else SpeedTaskConfig()))
+        probe = SpeedTask(recipe.learning_task(
+            task if task is not None else SpeedTaskConfig(load_signal=load_signal)))
         try:
             ident = identify(plant, probe, collector, seed=streams.plant_seed)
         except Exception as exc:  # keep what the plant did before the run broke off
@@ -93,7 +95,8 @@ class GrowingBatch:
                         episodes_lib.transitions(cut_short, probe), 0)
             raise
         self.identification = ident
-        task = task if task is not None else SpeedTaskConfig(band=ident.band())
+        task = task if task is not None else SpeedTaskConfig(band=ident.band(),
+                                                             load_signal=load_signal)
         self.task = SpeedTask(recipe.learning_task(task))
         self.cycles = recipe.episode_cycles(cycle_time, ident.time_constant)
         self.first = ident.trajectory.decisions  # the identification opens the budget
@@ -108,7 +111,7 @@ class GrowingBatch:
                                                   plant.n_motors, self.limit,
                                                   recipe.low_target_share)
         self.q0 = start_network(self.task, recipe, streams.network_seed,
-                                ident.input_magnitudes())
+                                ident.input_magnitudes(self.task.config.load_signal))
         self.controller = NFQController(self.q0, self.task, epsilon=recipe.epsilon,
                                         rng=streams.exploration)
         measured = episodes_lib.transitions(ident.trajectory, self.task)
@@ -222,6 +225,7 @@ def learn(
     log_metadata: dict[str, Any] | None = None,
     collector: collection.Collector = collection.in_process,
     progress: Callable[[int, int], None] | None = None,
+    load_signal: str = "current",
 ) -> LearningResult:
     """Learn a speed controller from scratch on ``plant`` by the growing batch.
 
@@ -243,11 +247,14 @@ def learn(
         collector: Runs each round of episodes (default in-process; the runtime's paced
             collector for a real plant).
         progress: Called as ``progress(episodes_done, episodes)``.
+        load_signal: The state's first input when ``task`` is None
+            (:attr:`SpeedTaskConfig.load_signal`: ``"current"`` or ``"speed_change"``).
     """
     from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
 
     run = GrowingBatch(plant, task, recipe, seed=seed, target_limit=target_limit,
-                       log_path=log_path, log_metadata=log_metadata, collector=collector)
+                       log_path=log_path, log_metadata=log_metadata, collector=collector,
+                       load_signal=load_signal)
     try:
         while not run.done:
             request = run.collect_round()

@@ -3,7 +3,8 @@
 Before learning, the plant is driven through steps of the integrated output U -- up to +1,
 then over to -1 -- each level held until every motor's speed has settled (or a cap). From the
 readings: the reachable speed (the smaller steady |speed| at full duty either way, over the
-motors), the current range (the largest |current|, a full reversal included) and a time
+motors), the current range (the largest |current|, a full reversal included), the largest
+speed change in one cycle (the other load signal's range) and a time
 constant (the 63 % rise time of the step to +1, corrected for the integrating ramp and the
 cycle-mean reading) and the speed reading's noise (from cycle-to-cycle changes while a level is
 held). The steps move U only
@@ -40,8 +41,9 @@ BAND_SHARE = 1.0 / 24.0
 #: band near the noise makes the learned controller chatter inside it and single noisy
 #: readings leave it (docs/motors.md).
 NOISE_BANDS = 8.0
-#: The network's nominal input magnitudes relative to what was identified: current over half
-#: the current range, speed and error over the reachable speed / 2.4 (the Tribot: 5 A, 50 rad/s).
+#: The network's nominal input magnitudes relative to what was identified: the load signal
+#: (current or speed change) over half its range, speed and error over the reachable speed / 2.4
+#: (the Tribot: 5 A, 50 rad/s).
 CURRENT_SHARE, SPEED_SHARE = 0.5, 1.0 / 2.4
 
 
@@ -84,6 +86,7 @@ class StepDriver:
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
+        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
 
     def done(self) -> bool:
         """True once every level has been held."""
@@ -92,12 +95,14 @@ class StepDriver:
     def reset(self, u0: np.ndarray) -> None:
         """Start from input ``u0`` (normalised)."""
         self.u = np.asarray(u0, dtype=float).copy()
+        self.previous_speed = None
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next input: one action nearer the level (normalised)."""
         self._observe(reading)
         level = LEVELS[min(self.level_index, len(LEVELS) - 1)]
-        self.last_states = self.task.state(reading, self.u, target)
+        self.last_states = self.task.state(reading, self.u, target, self.previous_speed)
+        self.previous_speed = np.array(reading.speed, dtype=float)
         reach = np.clip(self.u[:, None] + self.task.action_values[None, :],
                         self.task.config.u_min, self.task.config.u_max)
         self.last_actions = np.abs(reach - level).argmin(axis=1)
@@ -159,6 +164,8 @@ class Identification:
         speed_noise: The speed reading's noise, rad/s (standard deviation, from the changes
             between consecutive readings while a level was held, pooled over the motors; a
             drive still creeping at the cap reads a little noisier than it is).
+        speed_change_range: The largest |speed change| between consecutive readings, rad/s
+            per cycle (the speed-change load signal's range; a full reversal included).
     """
 
     reachable_speed: float
@@ -167,6 +174,7 @@ class Identification:
     settled: bool
     trajectory: Trajectory
     speed_noise: float = 0.0
+    speed_change_range: float = 0.0
 
     @property
     def seconds(self) -> float:
@@ -178,9 +186,15 @@ class Identification:
         measured)."""
         return default_band(self.reachable_speed, self.speed_noise)
 
-    def input_magnitudes(self) -> np.ndarray:
-        """Nominal network input magnitudes (I [A], U, E [rad/s], w [rad/s], dU) for this drive."""
-        return nominal_magnitudes(self.reachable_speed, self.current_range)
+    def input_magnitudes(self, load_signal: str = "current") -> np.ndarray:
+        """Nominal network input magnitudes (load signal [A or rad/s per cycle], U, E [rad/s],
+        w [rad/s], dU) for this drive, the first for the task's ``load_signal``."""
+        return nominal_magnitudes(self.reachable_speed, self.load_signal_range(load_signal))
+
+    def load_signal_range(self, load_signal: str) -> float:
+        """The largest |value| of the state's first input seen: the current range (A) or the
+        speed-change range (rad/s per cycle)."""
+        return self.speed_change_range if load_signal == "speed_change" else self.current_range
 
     def advice(self, cycle_time: float) -> str | None:
         """A warning when the cycle time does not suit the drive's time constant, else None."""
@@ -204,7 +218,8 @@ class Identification:
         return {"reachable_speed_rad_s": self.reachable_speed,
                 "current_range_a": self.current_range, "time_constant_s": self.time_constant,
                 "settled": self.settled, "seconds": self.seconds,
-                "speed_noise_rad_s": self.speed_noise, "band_rad_s": self.band()}
+                "speed_noise_rad_s": self.speed_noise, "band_rad_s": self.band(),
+                "speed_change_range_rad_s": self.speed_change_range}
 
 
 def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
@@ -215,11 +230,14 @@ def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
                               NOISE_BANDS * float(speed_noise)), 1))
 
 
-def nominal_magnitudes(reachable_speed: float, current_range: float) -> np.ndarray:
-    """The network's nominal input magnitudes (I [A], U, E [rad/s], w [rad/s], dU) for a drive
-    of this reachable speed (rad/s) and current range (A), e.g. from a log's header."""
+def nominal_magnitudes(reachable_speed: float, load_signal_range: float) -> np.ndarray:
+    """The network's nominal input magnitudes (load signal, U, E [rad/s], w [rad/s], dU) for a
+    drive of this reachable speed (rad/s) whose load signal reached +- ``load_signal_range``
+    (the current range in A, or the speed-change range in rad/s per cycle), e.g. from a log's
+    header."""
     speed = float(reachable_speed) * SPEED_SHARE
-    return np.array([max(float(current_range) * CURRENT_SHARE, 1e-3), 0.5, speed, speed, 0.15])
+    return np.array([max(float(load_signal_range) * CURRENT_SHARE, 1e-3), 0.5, speed, speed,
+                     0.15])
 
 
 def identify(plant: Plant, task: SpeedTask, collector=None, *, seed: int | None = None,
@@ -242,9 +260,10 @@ def identify(plant: Plant, task: SpeedTask, collector=None, *, seed: int | None 
     steady = driver.steady
     reach = float(min(np.min(steady[LEVELS[0]]), np.min(-steady[LEVELS[1]])))
     current = float(np.nanmax(np.abs(trajectory.current)))
+    speed_change = float(np.nanmax(np.abs(np.diff(trajectory.speed, axis=0)), initial=0.0))
     rise = trajectory.segment(0, driver.rise_end)
     return Identification(reach, current, rise_time(rise, steady[LEVELS[0]]), driver.settled,
-                          trajectory, driver.speed_noise())
+                          trajectory, driver.speed_noise(), speed_change)
 
 
 def rise_time(trajectory: Trajectory, final: np.ndarray) -> float:

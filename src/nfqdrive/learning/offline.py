@@ -64,9 +64,11 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
     if limit is None:
         limit = float(np.abs(transitions.states[:, 2] + transitions.states[:, 3]).max())
     magnitudes = None
-    if {"reachable_speed_rad_s", "current_range_a"} <= identified.keys():
+    signal_range = {"current": "current_range_a",
+                    "speed_change": "speed_change_range_rad_s"}[task.load_signal]
+    if {"reachable_speed_rad_s", signal_range} <= identified.keys():
         magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
-                                        identified["current_range_a"])
+                                        identified[signal_range])
     return LogTask(task, float(metadata.get("cycle_time_s", PAPER_CYCLE_TIME)), float(limit),
                    magnitudes, float(identified.get("time_constant_s") or 0.0))
 

@@ -15,9 +15,9 @@ def with_targets(transitions: Transitions, task: SpeedTask, targets: np.ndarray)
     """The same motor transitions measured against other targets (rad/s, one per row): E and
     the cost recomputed by the one maker, everything the motor did unchanged."""
     s, nxt = transitions.states, transitions.next_states
-    return make_transitions(task, current=s[:, 0], u_previous=s[:, 1], speed=s[:, 3],
-                            actions=transitions.actions, next_current=nxt[:, 0], u=nxt[:, 1],
-                            next_speed=nxt[:, 3], target=targets)
+    return make_transitions(task, load_input=s[:, 0], u_previous=s[:, 1], speed=s[:, 3],
+                            actions=transitions.actions, next_load_input=nxt[:, 0],
+                            u=nxt[:, 1], next_speed=nxt[:, 3], target=targets)
 
 
 def recorded_targets(transitions: Transitions) -> np.ndarray:

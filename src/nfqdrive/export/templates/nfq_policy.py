@@ -11,10 +11,22 @@ does not import nfqdrive or PyTorch. Usage::
         u = policy.step(current, speed, target)   # A, rad/s, rad/s -> amplifier input u
         send_to_amplifier(u)                      # normalised PWM duty in [u_min, u_max]
 
-Each ``step`` forms the state s = (I [A], U [normalised], E = target - speed [rad/s],
+Each ``step`` forms the state s = (load signal, U [normalised], E = target - speed [rad/s],
 speed [rad/s]), picks the action a = argmin_a Q(s, a) (ties: the lowest index) and returns
 U <- clip(U + dU[a], u_min, u_max). The decisions are those of nfqdrive's NFQController
 for the same file (the network is evaluated in float64, as there).
+
+The load signal, the state's first column, is the one the controller was learned with; the
+controller file names it (task "load_signal"; files without the key are "current"), and
+``policy.load_signal`` / ``policy.state_names`` / ``policy.state_units`` tell which:
+
+- "current": the measured armature current I in A (the paper's layout);
+- "speed_change": speed - the speed at the previous ``step``, rad/s per cycle (0 at the
+  first step after ``reset``); ``step`` keeps that speed itself, the ``current`` argument
+  is then not an input (it is still checked to be finite, so the call is the same for
+  every controller).
+
+``step`` takes the same three readings for both, so code calling it need not know which.
 """
 
 from __future__ import annotations
@@ -36,9 +48,20 @@ FORMAT_VERSION = 1
 CONTROLLER_KIND = "nfq-integrating-speed"
 CONTROLLER_VERSION = 1
 
-#: State columns in order, with units.
+#: State columns in order, with units, of the paper's layout (load signal "current"). A
+#: file's own layout is ``Policy.state_names`` / ``Policy.state_units``: only the first column
+#: differs, by LOAD_SIGNALS.
 STATE_NAMES = ("current", "u", "error", "speed")
 STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
+#: The state's first column for each load signal a controller file can name (task
+#: "load_signal"): (name, unit, meaning). The same table as nfqdrive.control.task's.
+LOAD_SIGNALS = {
+    "current": ("current", "A", "measured armature current I"),
+    "speed_change": ("speed_change", "rad/s per cycle",
+                     "speed change since the last cycle, w_t - w_(t-1)"),
+}
+#: What a task without "load_signal" (a file written before the key existed) means.
+DEFAULT_LOAD_SIGNAL = "current"
 
 # (s, a, c) with act(p) = a * tanh(s * p) + c: the sigmoid is 0.5 * tanh(p / 2) + 0.5 exactly.
 _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
@@ -54,9 +77,14 @@ class Policy:
     Attributes:
         action_values: dU of each action (normalised amplifier input per cycle).
         u_min, u_max: Limits of the integrated output U (normalised).
-        u: The integrated output U (normalised), the controller's only state.
+        u: The integrated output U (normalised).
+        previous_speed: Speed (rad/s) at the last ``step``, None after ``reset``: the
+            speed-change input is measured from it (kept for the current layout too).
         last_action: Action index chosen by the last ``step`` (-1 before the first).
         task: The task configuration stored in the file (band in rad/s, ...).
+        load_signal: The state's first column, "current" or "speed_change" (LOAD_SIGNALS).
+        state_names, state_units: The state's columns in order, as ``step`` forms them and
+            ``q_values`` / ``greedy`` expect them.
     """
 
     def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], activations: list[str],
@@ -66,6 +94,15 @@ class Policy:
         self.u_min = float(task["u_min"])
         self.u_max = float(task["u_max"])
         self.task = dict(task)
+        self.load_signal = str(task.get("load_signal", DEFAULT_LOAD_SIGNAL))
+        if self.load_signal not in LOAD_SIGNALS:
+            raise PolicyFileError(
+                f"unknown load_signal {self.load_signal!r} in the file's task: this loader "
+                f"knows {', '.join(sorted(LOAD_SIGNALS))}")
+        name, unit, _ = LOAD_SIGNALS[self.load_signal]
+        self.state_names = (name, *STATE_NAMES[1:])
+        self.state_units = (unit, *STATE_UNITS[1:])
+        self._speed_change = self.load_signal == "speed_change"
         self.target_scale = float(target_scale)
         self.output = activations[-1]
         # Fold input scaling, the action input and the sigmoid's 0.5 factors into the weights,
@@ -88,6 +125,7 @@ class Policy:
         self._du = [float(v) for v in self.action_values]
         self._state = np.zeros(4)
         self.u = 0.0
+        self.previous_speed: float | None = None
         self.last_action = -1
 
     @property
@@ -113,32 +151,47 @@ class Policy:
 
     def q_values(self, states: Any) -> np.ndarray:
         """Q(s, a) in cost units (lower is better), shape (N, n_actions) for states (N, 4)
-        laid out as (I [A], U, E [rad/s], speed [rad/s])."""
+        laid out as ``state_names`` (load signal, U, E [rad/s], speed [rad/s]); the caller
+        forms the first column by ``load_signal``."""
         z = self._z(self._check(states))
         if self.output == "sigmoid":
             z = 0.5 * np.tanh(0.5 * z) + 0.5
         return z / self.target_scale
 
     def greedy(self, states: Any) -> np.ndarray:
-        """argmin_a Q(s, a) for states (N, 4), shape (N,); ties go to the lowest index."""
+        """argmin_a Q(s, a) for states (N, 4) laid out as ``state_names``, shape (N,); ties go
+        to the lowest index."""
         # The output unit is increasing, so its pre-activation orders the actions as Q does.
         return np.argmin(self._z(self._check(states)), axis=-1)
 
     def reset(self, u0: float = 0.0) -> None:
-        """Start with integrated output U = u0 (normalised, clipped to [u_min, u_max])."""
+        """Start with integrated output U = u0 (normalised, clipped to [u_min, u_max]) and no
+        previous speed: the next step's speed change is 0, as NFQController's after reset."""
         if not math.isfinite(u0):
             raise ValueError(f"u0 must be finite, got {u0}")
         self.u = min(max(float(u0), self.u_min), self.u_max)
+        self.previous_speed = None
         self.last_action = -1
 
     def step(self, current: float, speed: float, target: float) -> float:
         """One control cycle: measured current (A), measured speed (rad/s) and target speed
-        (rad/s) in, the next amplifier input u = U (normalised) out."""
+        (rad/s) in, the next amplifier input u = U (normalised) out.
+
+        state[0] is ``current`` or, for load signal "speed_change", ``speed`` minus the speed
+        of the previous step (0 at the first after ``reset``). All three readings must be
+        finite for either layout (ValueError otherwise, and nothing changes): one rule for
+        every controller file, as the C export's.
+        """
         if not (math.isfinite(current) and math.isfinite(speed) and math.isfinite(target)):
             raise ValueError(f"non-finite reading: current={current}, speed={speed}, "
                              f"target={target}")
         s = self._state
-        s[0] = current
+        if self._speed_change:
+            previous = speed if self.previous_speed is None else self.previous_speed
+            s[0] = speed - previous
+        else:
+            s[0] = current
+        self.previous_speed = float(speed)
         s[1] = self.u
         s[2] = target - speed
         s[3] = speed
@@ -202,8 +255,12 @@ def load(path: str | os.PathLike[str] | None = None) -> Policy:
         offset = np.asarray(arrays["input_offset"], dtype=np.float64).reshape(-1)
         scale = np.asarray(arrays["input_scale"], dtype=np.float64).reshape(-1)
         _validate(layers, acts, action_values, offset, scale, header["target_scale"])
+        if not isinstance(info.get("task"), dict):
+            raise ValueError("the controller has no task configuration")
         return Policy(layers, acts, action_values, offset, scale, float(header["target_scale"]),
                       info["task"])
+    except PolicyFileError as exc:  # already says what is wrong; add the file
+        raise PolicyFileError(f"{path}: {exc}") from exc
     except (KeyError, ValueError, TypeError) as exc:
         raise PolicyFileError(f"{path}: inconsistent controller file: {exc}") from exc
 
