@@ -52,6 +52,8 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
                                  "100", "--out", str(log), "--quiet"])
     assert result.exit_code == 0, result.output
     assert read_log(log).state_names[0] == "speed_change"
+    limits = read_log(log).metadata["target_limits_rad_s"]
+    assert len(set(limits)) == 3 and limits[0] > limits[2]  # the free wheel reaches further
     result = runner.invoke(app, ["train", str(log), "--out", str(tmp_path / "c.npz"),
                                  "--config", str(config), "--iterations", "2", "--quiet"])
     assert result.exit_code == 0, result.output

@@ -110,6 +110,43 @@ def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
     np.testing.assert_array_equal(more.costs, task.cost(more.next_states))
 
 
+def test_motors_under_different_loads_train_within_their_own_reach(tmp_path):
+    from nfqdrive.evaluation.tasks import SteadyStateMap
+    from nfqdrive.learning.growing_batch import GrowingBatch
+
+    plant = DCMotor(n_motors=2, load=["air", "heavy"])
+    recipe = Recipe(episodes=40, relabel_targets=2, nfq=NFQConfig(hidden=(6, 5), epochs=5))
+    run = GrowingBatch(plant, None, recipe, seed=1, log_path=tmp_path / "log.parquet")
+    run.close()
+    reach = [SteadyStateMap(m).reachable_speed for m in plant.drive_models()]
+    np.testing.assert_allclose(run.identification.reachable_speeds, reach, rtol=0.02)
+    np.testing.assert_allclose(run.limits, 0.82 * np.array(run.identification.reachable_speeds))
+    assert reach[0] > 1.15 * reach[1]  # the free wheel runs faster than the heavy one
+    assert (np.abs(run.targets) <= run.limits).all()
+    assert np.abs(run.targets[:, 0]).max() > run.limits[1]  # beyond the heavy wheel's range
+    patterns = run.patterns[0]  # the identification's rows and their relabelled copies
+    targets = patterns.states[:, 2] + patterns.states[:, 3]
+    motor = np.tile([0, 1], len(patterns) // 2)  # rows go motor by motor
+    copies = slice(len(patterns) // 3, None)  # the relabelled rows
+    assert (np.abs(targets[copies]) <= run.limits[motor[copies]] + 1e-9).all()
+    assert np.abs(targets[copies][motor[copies] == 0]).max() > run.limits[1]
+    header = read_log(tmp_path / "log.parquet").metadata
+    assert header["target_limits_rad_s"] == run.limits.tolist()
+    assert header["target_limit_rad_s"] == run.limits.min()
+
+
+def test_offline_training_relabels_each_motor_within_its_own_range():
+    from nfqdrive.learning import log_task
+
+    rows = Transitions(np.ones((3, 4)), [0, 1, 2], np.zeros(3), np.ones((3, 4)), np.zeros(3))
+    header = {"target_limit_rad_s": 80.0, "target_limits_rad_s": [99.0, 80.0]}
+    read = log_task(header, rows)
+    assert read.row_limits(np.array([0, 1, 0])).tolist() == [99.0, 80.0, 99.0]
+    with pytest.raises(ValueError, match="target ranges for 2 motors"):
+        read.row_limits(np.array([0, 2]))
+    assert log_task({"target_limit_rad_s": 80.0}, rows).row_limits(np.array([0, 5])) == 80.0
+
+
 def test_low_targets_lie_within_a_fifth_of_the_range():
     targets = episode_targets(np.random.default_rng(0), 400, 2, 100.0, low_share=1.0)
     assert np.abs(targets).max() <= 20.0
@@ -117,6 +154,10 @@ def test_low_targets_lie_within_a_fifth_of_the_range():
     assert np.abs(wide).max() > 90.0
     with pytest.raises(ValueError, match="target range"):
         episode_targets(np.random.default_rng(0), 1, 1, math.nan)
+    each = episode_targets(np.random.default_rng(0), 400, 2, np.array([100.0, 10.0]))
+    assert np.abs(each[:, 0]).max() > 90.0 and np.abs(each[:, 1]).max() <= 10.0
+    with pytest.raises(ValueError, match="one per motor"):
+        episode_targets(np.random.default_rng(0), 1, 3, np.array([100.0, 10.0]))
 
 
 def test_a_short_growing_batch_beats_the_untrained_network(tmp_path):

@@ -156,10 +156,10 @@ def sim_board(
     typer.echo(f"sim-board stopped after {sets} SETs", err=True)
 
 
-def _target_limit(max_target: float | None, reachable: float, fraction: float,
-                  plant: Any = None) -> float:
+def _target_limit(max_target: float | None, reachable: Any, fraction: float,
+                  plant: Any = None) -> Any:
     """The training target range, rad/s: ``--max-target`` (checked against what the plant can
-    do) or the recipe's share of the identified reachable speed."""
+    do) or the recipe's share of the identified reachable speed (one, or one per motor)."""
     from nfqdrive.plants.model import drive_models
 
     if max_target is None:
@@ -365,13 +365,17 @@ def collect(
                                f"motor-cycles not logged) to {out}")
                     log.close()
                     raise typer.Exit(finish(results, the_plant, quiet=quiet)) from None
-                limit = _target_limit(max_target, ident.reachable_speed, recipe.target_fraction)
+                reach = np.asarray(ident.reachable_speeds or (ident.reachable_speed,))
+                limits = np.broadcast_to(_target_limit(max_target, reach,
+                                                       recipe.target_fraction),
+                                         (the_plant.n_motors,)).astype(float)
                 first = ident.trajectory.decisions
                 if policy == "steer" and band is None:  # steer by the drive's own band
                     controller = SteeringDriver(SpeedTaskConfig(band=ident.band(),
                                                                 load_signal=signal),
                                                 rng=streams.exploration, epsilon=epsilon)
-                log.update_metadata({"target_limit_rad_s": limit,
+                log.update_metadata({"target_limit_rad_s": float(limits.min()),
+                                     "target_limits_rad_s": limits.tolist(),
                                      # what the run controls to; random driving has none
                                      "band_rad_s": controller.task.config.band
                                      if policy != "random" else
@@ -380,7 +384,7 @@ def collect(
                                      "identification_cycles": first})
                 lengths = episode_lengths(episodes * cycles, cycles, first)
                 targets = episode_targets(streams.targets, len(lengths), the_plant.n_motors,
-                                          limit, recipe.low_target_share)
+                                          limits, recipe.low_target_share)
                 _, made = collect_episodes(
                     the_plant, controller, task, targets, lengths, seed=None,
                     start=ident.trajectory.end, collector=collector,
@@ -572,14 +576,20 @@ def train(
     logged_seed = log.metadata.get("seed")
     if seed is None:
         seed = logged_seed if isinstance(logged_seed, int) and logged_seed >= 0 else 0
-    task, cycle, limit = header.task, header.cycle_time, header.target_limit
+    task, cycle = header.task, header.cycle_time
+    try:
+        limit = header.row_limits(log.column("motor"))
+    except ValueError as exc:
+        raise fail(f"cannot train on {log_path}: {exc}") from None
+    span = np.unique(np.asarray(limit, dtype=float))
     if not quiet:
         typer.echo(f"training on {len(transitions)} transitions ({cycle * 1e3:g} ms cycles"
                    + ("" if math.isclose(cycle, PAPER_CYCLE_TIME) else
                       f", not the paper's {PAPER_CYCLE_TIME * 1e3:g} ms: the recipe's "
                       "horizons are in seconds and scale with it")
                    + f"): {recipe.describe(cycle, header.time_constant)}; relabelled "
-                   f"targets within +-{limit:.1f} rad/s")
+                   "targets within +-" + " / ".join(f"{v:.1f}" for v in span) + " rad/s"
+                   + (" (each motor its own)" if span.size > 1 else ""))
     start = time.perf_counter()
     try:
         result = train_controller(transitions, task, recipe, cycle_time=cycle,

@@ -81,13 +81,17 @@ class Streams:
                    int(seed))
 
 
-def episode_targets(rng: np.random.Generator, episodes: int, n_motors: int, limit: float,
-                    low_share: float = 0.0) -> np.ndarray:
+def episode_targets(rng: np.random.Generator, episodes: int, n_motors: int,
+                    limit: float | np.ndarray, low_share: float = 0.0) -> np.ndarray:
     """One random target per episode and motor, rad/s, (episodes, n_motors): uniform within
-    +- ``limit``, a share ``low_share`` of them within +- 20 % of it instead. Drawn episode by
-    episode, so the first episodes' targets do not depend on how many follow."""
-    if not (np.isfinite(limit) and limit > 0):
-        raise ValueError(f"the target range must be a finite speed > 0 rad/s, got {limit}")
+    +- ``limit`` (one for all motors, or one per motor), a share ``low_share`` of them within
+    +- 20 % of it instead. Drawn episode by episode, so the first episodes' targets do not
+    depend on how many follow."""
+    limit = np.asarray(limit, dtype=float)
+    if limit.shape not in ((), (n_motors,)) or not (np.isfinite(limit).all()
+                                                    and (limit > 0).all()):
+        raise ValueError(f"the target range must be a finite speed > 0 rad/s (one, or one per "
+                         f"motor), got {limit.tolist()}")
     targets = np.empty((episodes, n_motors))
     for e in range(episodes):
         targets[e] = rng.uniform(-limit, limit, n_motors)

@@ -19,6 +19,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from nfqdrive import episodes as episodes_lib
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
@@ -105,10 +107,14 @@ class GrowingBatch:
         self.lengths = collection.episode_lengths(
             recipe.episodes * recipe.episode_cycles(cycle_time), self.cycles, self.first)
         self.nfq_config = recipe.nfq_config(cycle_time, seed, ident.time_constant)
-        self.limit = target_limit if target_limit is not None else (
-            recipe.target_fraction * ident.reachable_speed)
+        # each motor's own range: under different loads they reach different speeds
+        reach = np.asarray(ident.reachable_speeds or (ident.reachable_speed,), dtype=float)
+        self.limits = np.broadcast_to(
+            target_limit if target_limit is not None else recipe.target_fraction * reach,
+            (int(plant.n_motors),)).astype(float)
+        """Training targets of each motor lie within +- this, rad/s (n_motors,)."""
         self.targets = collection.episode_targets(streams.targets, len(self.lengths),
-                                                  plant.n_motors, self.limit,
+                                                  plant.n_motors, self.limits,
                                                   recipe.low_target_share)
         self.q0 = start_network(self.task, recipe, streams.network_seed,
                                 ident.input_magnitudes(self.task.config.load_signal))
@@ -116,7 +122,8 @@ class GrowingBatch:
                                         rng=streams.exploration)
         measured = episodes_lib.transitions(ident.trajectory, self.task)
         self.log = None if log_path is None else collection.open_log(
-            log_path, self.task.config, cycle_time=cycle_time, target_limit=self.limit,
+            log_path, self.task.config, cycle_time=cycle_time,
+            target_limit=float(self.limits.min()), target_limits_rad_s=self.limits.tolist(),
             episode_cycles=self.cycles, plant=(log_metadata or {}).get("plant", {}), mode="w",
             identification=ident.to_dict(), identification_cycles=self.first, seed=seed,
             band_rad_s=self.task.config.band,
@@ -152,7 +159,7 @@ class GrowingBatch:
             self.patterns.append(relabel(made.transitions, self.task,
                                          self.recipe.relabel_targets, self.streams.patterns,
                                          near_fraction=self.recipe.relabel_near_fraction,
-                                         limit=self.limit))
+                                         limit=self.limits[made.motor]))
 
     def collect_round(self) -> tuple[Transitions, QFunction] | None:
         """Drive the next round of episodes; the patterns NFQ fits now (everything so far) and

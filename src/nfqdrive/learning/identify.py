@@ -166,6 +166,8 @@ class Identification:
             drive still creeping at the cap reads a little noisier than it is).
         speed_change_range: The largest |speed change| between consecutive readings, rad/s
             per cycle (the speed-change load signal's range; a full reversal included).
+        reachable_speeds: Each motor's own reachable speed, rad/s (the smaller steady |speed|
+            at u = +1 and u = -1); motors under different loads reach different speeds.
     """
 
     reachable_speed: float
@@ -175,6 +177,7 @@ class Identification:
     trajectory: Trajectory
     speed_noise: float = 0.0
     speed_change_range: float = 0.0
+    reachable_speeds: tuple[float, ...] = ()
 
     @property
     def seconds(self) -> float:
@@ -219,7 +222,8 @@ class Identification:
                 "current_range_a": self.current_range, "time_constant_s": self.time_constant,
                 "settled": self.settled, "seconds": self.seconds,
                 "speed_noise_rad_s": self.speed_noise, "band_rad_s": self.band(),
-                "speed_change_range_rad_s": self.speed_change_range}
+                "speed_change_range_rad_s": self.speed_change_range,
+                "reachable_speeds_rad_s": list(self.reachable_speeds)}
 
 
 def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
@@ -258,12 +262,14 @@ def identify(plant: Plant, task: SpeedTask, collector=None, *, seed: int | None 
             f"the identification stopped after {trajectory.decisions} cycles, before its steps "
             "were done", trajectory)
     steady = driver.steady
-    reach = float(min(np.min(steady[LEVELS[0]]), np.min(-steady[LEVELS[1]])))
+    each = np.minimum(steady[LEVELS[0]], -steady[LEVELS[1]])
+    reach = float(np.min(each))
     current = float(np.nanmax(np.abs(trajectory.current)))
     speed_change = float(np.nanmax(np.abs(np.diff(trajectory.speed, axis=0)), initial=0.0))
     rise = trajectory.segment(0, driver.rise_end)
     return Identification(reach, current, rise_time(rise, steady[LEVELS[0]]), driver.settled,
-                          trajectory, driver.speed_noise(), speed_change)
+                          trajectory, driver.speed_noise(), speed_change,
+                          tuple(float(v) for v in np.atleast_1d(each)))
 
 
 def rise_time(trajectory: Trajectory, final: np.ndarray) -> float:

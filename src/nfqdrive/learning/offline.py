@@ -40,6 +40,20 @@ class LogTask:
     time_constant: float = 0.0
     """The drive's time constant from the log's identification, s (sets a slow drive's
     discount); 0 without one."""
+    motor_limits: tuple[float, ...] = ()
+    """Each motor's training target range, rad/s, where the log records one per motor
+    (motors under different loads reach different speeds); empty: ``target_limit`` for all."""
+
+    def row_limits(self, motors: np.ndarray) -> float | np.ndarray:
+        """The relabelling range of each row recorded on motor ``motors[i]``, rad/s: its
+        motor's, or ``target_limit`` when the log has no per-motor ranges."""
+        motors = np.asarray(motors, dtype=np.int64)
+        if not self.motor_limits:
+            return self.target_limit
+        if motors.size and (motors.min() < 0 or motors.max() >= len(self.motor_limits)):
+            raise ValueError(f"the log has rows of motor {int(motors.max())} but target ranges "
+                             f"for {len(self.motor_limits)} motors")
+        return np.asarray(self.motor_limits, dtype=float)[motors]
 
 
 def log_task(metadata: dict, transitions: Transitions, band: float | None = None) -> LogTask:
@@ -69,8 +83,9 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
     if {"reachable_speed_rad_s", signal_range} <= identified.keys():
         magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
                                         identified[signal_range])
+    per_motor = tuple(float(v) for v in metadata.get("target_limits_rad_s") or ())
     return LogTask(task, float(metadata.get("cycle_time_s", PAPER_CYCLE_TIME)), float(limit),
-                   magnitudes, float(identified.get("time_constant_s") or 0.0))
+                   magnitudes, float(identified.get("time_constant_s") or 0.0), per_motor)
 
 
 @dataclass
@@ -93,7 +108,7 @@ def train(
     recipe: Recipe,
     *,
     cycle_time: float,
-    target_limit: float,
+    target_limit: float | np.ndarray,
     seed: int = 0,
     iterations: int | None = None,
     input_magnitudes: np.ndarray | None = None,
@@ -109,7 +124,7 @@ def train(
         recipe: How to learn.
         cycle_time: The cycle time the transitions were recorded at, s (sets the discount).
         target_limit: Relabelled targets are drawn within +- this, rad/s (the collection's
-            target range).
+            target range): one for all rows, or one per row (:meth:`LogTask.row_limits`).
         seed: Seeds relabelling and the network.
         iterations: NFQ iterations (default ``recipe.offline_iterations``).
         input_magnitudes: The network's nominal input magnitudes (I [A], U, E [rad/s],

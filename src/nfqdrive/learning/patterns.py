@@ -26,19 +26,21 @@ def recorded_targets(transitions: Transitions) -> np.ndarray:
 
 
 def relabel(transitions: Transitions, task: SpeedTask, copies: int, rng: np.random.Generator,
-            *, near_fraction: float, limit: float) -> Transitions:
+            *, near_fraction: float, limit: float | np.ndarray) -> Transitions:
     """The rows under ``task``'s cost, plus ``copies`` versions with random targets.
 
     A share ``near_fraction`` of the new targets lies near the recorded speed (normal, std
-    three bands, clipped to the range), the rest uniform within +- ``limit`` rad/s.
+    three bands, clipped to the range), the rest uniform within +- ``limit`` rad/s (one for
+    every row, or one per row: the range of the motor it was recorded on).
     """
     parts = [with_targets(transitions, task, recorded_targets(transitions))]
     n = len(transitions)
+    limit = np.broadcast_to(np.asarray(limit, dtype=float), (n,))
     for _ in range(copies):
         targets = rng.uniform(-limit, limit, n)
         near = rng.random(n) < near_fraction
         targets[near] = np.clip(transitions.states[near, 3] + rng.normal(
-            0.0, 3.0 * task.config.band, int(near.sum())), -limit, limit)
+            0.0, 3.0 * task.config.band, int(near.sum())), -limit[near], limit[near])
         parts.append(with_targets(transitions, task, targets))
     return Transitions.concatenate(parts)
 
