@@ -12,6 +12,7 @@ from nfqdrive.trials import (
     grid,
     nested,
     parse_seeds,
+    parse_values,
     read_results,
     run_trials,
     summary_table,
@@ -35,6 +36,14 @@ def test_grids_seeds_and_nested_settings():
     trials = grid("motor", MOTOR, range(2), {"episodes": 4}, {"epsilon": [0.1, 0.3]})
     assert len(trials) == 4 and {t.settings["epsilon"] for t in trials} == {0.1, 0.3}
     assert nested({"nfq.epochs": 5, "episodes": 2}) == {"nfq": {"epochs": 5}, "episodes": 2}
+
+
+def test_grid_values_split_at_the_commas_outside_lists_objects_and_quotes():
+    assert parse_values("1.3,2.0") == [1.3, 2.0]
+    assert parse_values("[20,20],[30,30]") == [[20, 20], [30, 30]]  # docs/sweeps.md's example
+    assert parse_values('{"a": [1, 2]},"x,y",plain') == [{"a": [1, 2]}, "x,y", "plain"]
+    with pytest.raises(ValueError, match="unbalanced"):
+        parse_values("[20,20")
 
 
 def test_a_sweep_writes_one_row_per_trial_records_a_failure_and_resumes(tmp_path):

@@ -86,6 +86,28 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def parse_values(text: str) -> list[Any]:
+    """A ``--grid`` value list: ``v1,v2,...`` split at the commas outside brackets, braces and
+    quotes (so ``[20,20],[30,30]`` is two lists), each read by :func:`parse_value`."""
+    items, depth, quote, start = [], 0, "", 0
+    for i, char in enumerate(text):
+        if quote:
+            quote = "" if char == quote and text[i - 1] != "\\" else quote
+        elif char in "\"'":
+            quote = char
+        elif char in "[{":
+            depth += 1
+        elif char in "]}":
+            depth -= 1
+        elif char == "," and depth == 0:
+            items.append(text[start:i])
+            start = i + 1
+    items.append(text[start:])
+    if depth != 0 or quote:
+        raise ValueError(f"unbalanced brackets or quotes in {text!r}")
+    return [parse_value(item.strip()) for item in items]
+
+
 def parse_assignment(text: str, option: str) -> tuple[str, str]:
     """``field=value`` (a ``--set`` or ``--grid`` argument)."""
     name, sep, value = text.partition("=")

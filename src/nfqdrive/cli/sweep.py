@@ -82,12 +82,12 @@ def sweep(
         for item in items:
             try:
                 name, value = runner.parse_assignment(item, option)
+                if option == "--set":
+                    fixed[name] = runner.parse_value(value)
+                else:
+                    varied[name] = runner.parse_values(value)
             except ValueError as exc:
                 raise typer.BadParameter(str(exc), param_hint=option) from None
-            if option == "--set":
-                fixed[name] = runner.parse_value(value)
-            else:
-                varied[name] = [runner.parse_value(v) for v in value.split(",")]
     trials = runner.grid(experiment, EXPERIMENTS[experiment][0], chosen, fixed, varied,
                          experiment_defaults(experiment))
     typer.echo(f"{len(trials)} trials of {experiment} on {backend} with {workers} worker(s)")
