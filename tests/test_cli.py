@@ -63,6 +63,9 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
                                  "--episodes", "2", "--cycles", "100", "--quiet"])
     assert result.exit_code == 0, result.output  # one load, the signal asked for
     assert read_log(tmp_path / "one.parquet").state_names[0] == "speed_change"
+    result = runner.invoke(app, ["collect", "--plant", "sim", "--policy", str(tmp_path / "c.npz"),
+                                 "--load-signal", "current", "--out", str(tmp_path / "x.parquet")])
+    assert result.exit_code == 2 and "learned on the load signal" in result.output
     result = runner.invoke(app, ["learn", "--plant", "sim", "--load-signal", "torque",
                                  "--out", str(tmp_path / "bad")])
     assert result.exit_code == 2 and "speed-change" in result.output

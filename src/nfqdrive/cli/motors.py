@@ -318,6 +318,10 @@ def collect(
                                                      SpeedTaskConfig().band,
                                                      load_signal=signal),
                              epsilon, streams.exploration)
+    if load_signal is not None and controller.task.config.load_signal != signal:
+        raise typer.BadParameter(f"the controller {policy} was learned on the load signal "
+                                 f"{controller.task.config.load_signal!r}; it cannot act on "
+                                 f"{signal!r}", param_hint="--load-signal")
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config)
     try:
