@@ -45,7 +45,8 @@ def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path
     log = read_log(out / "transitions.parquet")
     assert len(log) == metrics["transitions"] and log.metadata["task"]["inband_cost"] == 0.5
     report = (out / "report.md").read_text()
-    assert "5-6-5-1 sigmoid, the controller averaging the last 2" in report
+    assert ("5-6-5-1 sigmoid over (current, u, error, speed, dU), the controller averaging "
+            "the last 2") in report
     assert "c * 0.5 * (E / band)^2 inside" in report
 
 
@@ -97,6 +98,8 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
     log = read_log(tmp_path / "transitions.parquet")
     assert set(log.column("motor")) == {0, 1, 2}  # one motor per load, one network
     assert log.state_names[0] == "speed_change"
+    assert "sigmoid over (speed_change, u, error, speed, dU)" in (
+        tmp_path / "report.md").read_text()
     assert NFQController.load(tmp_path / "controller.npz").task.config.speed_change_input
     assert metrics["identification"]["speed_change_range_rad_s"] > 0
 

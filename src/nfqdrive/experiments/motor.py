@@ -285,9 +285,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
         f"{r.epsilon}, NFQ ({r.iterations_per_fit} iterations of {r.nfq.epochs} Rprop epochs) "
         f"after every {r.episodes_per_fit} episodes; {r.relabel_targets} relabelled targets per "
         f"transition ({r.relabel_near_fraction:.0%} near the recorded speed).", "",
-        "- network: " + "-".join(str(n) for n in (5, *r.nfq.hidden, 1)) + " sigmoid"
-        + (f", the controller averaging the last {r.average_last} NFQ calls' Q-functions"
-           if r.average_last > 1 else ""),
+        "- network: " + "-".join(str(n) for n in (5, *r.nfq.hidden, 1)) + " sigmoid over ("
+        + ", ".join((*s.task.state_names, "dU)")) + (f", the controller averaging the last "
+        f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else ""),
         f"- training targets within +-{r.target_fraction:.0%} of the reachable speed "
         f"({r.low_target_share:.0%} of the episodes within +-20 % of that); cost {cost}, "
         "charged on the state each action leads to",
