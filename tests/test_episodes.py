@@ -82,6 +82,13 @@ def test_a_speed_change_needs_the_decision_before_to_be_valid():
     broken = Trajectory(traj.speed, traj.current, traj.target, traj.u, traj.u_before,
                         traj.actions, valid, traj.cycle_time)
     assert sorted(set(range(10)) - set(transitions(broken, task).step.tolist())) == [4, 5]
+    speed = traj.speed.copy()
+    speed[4] = np.nan  # a lost reading: no change into it, out of it, nor the one after
+    lost = Trajectory(speed, traj.current, traj.target, traj.u, traj.u_before, traj.actions,
+                      traj.valid, traj.cycle_time)
+    made = transitions(lost, task)
+    assert sorted(set(range(10)) - set(made.step.tolist())) == [3, 4, 5]
+    assert np.isfinite(made.transitions.states).all()
     paper = transitions(broken, SpeedTask())
     assert sorted(set(range(10)) - set(paper.step.tolist())) == [4]
 

@@ -300,7 +300,7 @@ def transitions(trajectory: Trajectory, task: SpeedTask) -> MadeTransitions:
         # the speed change a controller saw spans one decision only if the decision before
         # was its own too (a run's first decision sees none: 0)
         before_ok = np.ones_like(keep)
-        before_ok[1:] = tr.valid[:-1, None] & finite[1:-1]
+        before_ok[1:] = tr.valid[:-1, None] & finite[:-2]
         keep &= before_ok
     step, motor = np.nonzero(keep)
     dropped = int(keep.size - step.size)
