@@ -637,10 +637,13 @@ def out_dir(path: Path, option: str = "--out") -> Path:
 def pick_load_signal(option: str | None, load: str) -> str:
     """The task's ``load_signal`` from ``--load-signal`` (default: by the loads ``--load``
     names), or a BadParameter."""
+    from nfqdrive.control.task import LOAD_SIGNALS
+
     if option is None:
         return "speed_change" if len(set(load.split(","))) > 1 else "current"
     signal = option.replace("-", "_")
-    if signal not in ("current", "speed_change"):
-        raise typer.BadParameter(f"must be 'current' or 'speed-change', got {option!r}",
+    if signal not in LOAD_SIGNALS:
+        choices = " or ".join(repr(name.replace("_", "-")) for name in LOAD_SIGNALS)
+        raise typer.BadParameter(f"must be {choices}, got {option!r}",
                                  param_hint="--load-signal")
     return signal

@@ -156,10 +156,10 @@ def sim_board(
     typer.echo(f"sim-board stopped after {sets} SETs", err=True)
 
 
-def _target_limit(max_target: float | None, reachable: Any, fraction: float,
-                  plant: Any = None) -> Any:
+def _target_limit(max_target: float | None, reachable: float, fraction: float,
+                  plant: Any = None) -> float:
     """The training target range, rad/s: ``--max-target`` (checked against what the plant can
-    do) or the recipe's share of the identified reachable speed (one, or one per motor)."""
+    do) or the recipe's share of the identified reachable speed."""
     from nfqdrive.plants.model import drive_models
 
     if max_target is None:
@@ -369,10 +369,8 @@ def collect(
                                f"motor-cycles not logged) to {out}")
                     log.close()
                     raise typer.Exit(finish(results, the_plant, quiet=quiet)) from None
-                reach = np.asarray(ident.reachable_speeds or (ident.reachable_speed,))
-                limits = np.broadcast_to(_target_limit(max_target, reach,
-                                                       recipe.target_fraction),
-                                         (the_plant.n_motors,)).astype(float)
+                limits = ident.target_limits(recipe.target_fraction, the_plant.n_motors,
+                                             max_target)  # checked above
                 first = ident.trajectory.decisions
                 if policy == "steer" and band is None:  # steer by the drive's own band
                     controller = SteeringDriver(SpeedTaskConfig(band=ident.band(),

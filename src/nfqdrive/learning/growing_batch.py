@@ -19,8 +19,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from nfqdrive import episodes as episodes_lib
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
@@ -107,11 +105,7 @@ class GrowingBatch:
         self.lengths = collection.episode_lengths(
             recipe.episodes * recipe.episode_cycles(cycle_time), self.cycles, self.first)
         self.nfq_config = recipe.nfq_config(cycle_time, seed, ident.time_constant)
-        # each motor's own range: under different loads they reach different speeds
-        reach = np.asarray(ident.reachable_speeds or (ident.reachable_speed,), dtype=float)
-        self.limits = np.broadcast_to(
-            target_limit if target_limit is not None else recipe.target_fraction * reach,
-            (int(plant.n_motors),)).astype(float)
+        self.limits = ident.target_limits(recipe.target_fraction, plant.n_motors, target_limit)
         """Training targets of each motor lie within +- this, rad/s (n_motors,)."""
         self.targets = collection.episode_targets(streams.targets, len(self.lengths),
                                                   plant.n_motors, self.limits,

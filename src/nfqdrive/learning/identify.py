@@ -45,6 +45,9 @@ NOISE_BANDS = 8.0
 #: (current or speed change) over half its range, speed and error over the reachable speed / 2.4
 #: (the Tribot: 5 A, 50 rad/s).
 CURRENT_SHARE, SPEED_SHARE = 0.5, 1.0 / 2.4
+#: Where :meth:`Identification.to_dict` (and so a log's header) keeps each load signal's range.
+LOAD_SIGNAL_RANGE_KEYS = {"current": "current_range_a",
+                          "speed_change": "speed_change_range_rad_s"}
 
 
 class IdentificationIncomplete(RuntimeError):
@@ -194,10 +197,20 @@ class Identification:
         w [rad/s], dU) for this drive, the first for the task's ``load_signal``."""
         return nominal_magnitudes(self.reachable_speed, self.load_signal_range(load_signal))
 
+    def target_limits(self, fraction: float, n_motors: int,
+                      limit: float | None = None) -> np.ndarray:
+        """Each motor's training target range, rad/s, (n_motors,): ``limit`` for all, else
+        ``fraction`` of each motor's own reachable speed (under different loads motors reach
+        different speeds)."""
+        reach = np.asarray(self.reachable_speeds or (self.reachable_speed,), dtype=float)
+        chosen = fraction * reach if limit is None else float(limit)
+        return np.broadcast_to(chosen, (int(n_motors),)).astype(float)
+
     def load_signal_range(self, load_signal: str) -> float:
         """The largest |value| of the state's first input seen: the current range (A) or the
         speed-change range (rad/s per cycle)."""
-        return self.speed_change_range if load_signal == "speed_change" else self.current_range
+        return {"current": self.current_range,
+                "speed_change": self.speed_change_range}[load_signal]
 
     def advice(self, cycle_time: float) -> str | None:
         """A warning when the cycle time does not suit the drive's time constant, else None."""

@@ -64,7 +64,7 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
     The band is ``band`` (rad/s), else the one the run controlled to (the header's
     ``band_rad_s``: ``--band``, or the identification's suggestion), else the one the log's
     identification suggests, else the log's task's."""
-    from nfqdrive.learning.identify import nominal_magnitudes
+    from nfqdrive.learning.identify import LOAD_SIGNAL_RANGE_KEYS, nominal_magnitudes
     from nfqdrive.learning.recipe import PAPER_CYCLE_TIME
 
     task = (SpeedTaskConfig.from_dict(metadata["task"]) if "task" in metadata
@@ -78,8 +78,7 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
     if limit is None:
         limit = float(np.abs(transitions.states[:, 2] + transitions.states[:, 3]).max())
     magnitudes = None
-    signal_range = {"current": "current_range_a",
-                    "speed_change": "speed_change_range_rad_s"}[task.load_signal]
+    signal_range = LOAD_SIGNAL_RANGE_KEYS[task.load_signal]
     if {"reachable_speed_rad_s", signal_range} <= identified.keys():
         magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
                                         identified[signal_range])
