@@ -1,7 +1,7 @@
 """Benchmark: the same recipe on every motor preset and load, over seeds: the motor x load table.
 
 Run: ``.venv/bin/python -m benchmarks.any_motor [--seeds 0:10] [--workers 2] [--out runs/any-motor]
-[--every-load] [--write]``
+[--every-load] [--rerun-stale] [--write]``
 
 Three ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
 transitions, the identification included; pooled: 1.5x that):
@@ -13,7 +13,8 @@ transitions, the identification included; pooled: 1.5x that):
 3. the Tribot's drive learned on the three loads pooled, evaluated on each and on the held-out
    load between floor and heavy.
 
-Each sweep resumes from its folder under ``--out``, so a rerun only runs missing trials. Prints
+Each sweep resumes from its folder under ``--out``, so a rerun only runs missing trials (and,
+with ``--rerun-stale``, those an older version of the code measured). Prints
 one Markdown table (per motor, load learned on and load evaluated on: the median and worst
 optimality ratio over the seeds, seeds settling every task, transitions); ``--write`` also puts
 it into docs/motors.md, and the rows of each controller on the loads it learned on into
@@ -49,9 +50,11 @@ def sweeps(every_load: bool) -> dict[str, list[str]]:
             "tribot-pooled": ["--set", f"motor={TRIBOT}", "--set", "loads=air+floor+heavy"]}
 
 
-def run_sweep(out: Path, settings: list[str], seeds: str, workers: int) -> None:
+def run_sweep(out: Path, settings: list[str], seeds: str, workers: int,
+              rerun_stale: bool = False) -> None:
     command = [*NFQDRIVE, "sweep", "--experiment", "motor", "--seeds", seeds, *settings,
-               "--workers", str(workers), "--out", str(out)]
+               "--workers", str(workers), "--out", str(out),
+               *(["--rerun-stale"] if rerun_stale else [])]
     print("$ nfqdrive " + " ".join(command[3:]), flush=True)
     subprocess.run(command, check=True)
 
@@ -98,13 +101,15 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("runs/any-motor"))
     parser.add_argument("--every-load", action="store_true")
+    parser.add_argument("--rerun-stale", action="store_true",
+                        help="measure again the trials other code measured (nfqdrive sweep's)")
     parser.add_argument("--write", action="store_true",
                         help="write the table into README.md and docs/motors.md")
     args = parser.parse_args(argv)
     rows: list[dict] = []
     current = experiment_defaults("motor")  # rows made under older defaults stay out
     for name, settings in sweeps(args.every_load).items():
-        run_sweep(args.out / name, settings, args.seeds, args.workers)
+        run_sweep(args.out / name, settings, args.seeds, args.workers, args.rerun_stale)
         rows += [row for row in read_results(args.out / name) if row.get("defaults") == current]
     lines = table(rows)
     print("\n".join(lines))

@@ -7,7 +7,9 @@ from nfqdrive.cli import app
 from nfqdrive.cli.sweep import experiment_defaults
 from nfqdrive.experiments.motor import MotorExperimentConfig
 from nfqdrive.trials import (
+    SUPERSEDED,
     Trial,
+    code_version,
     fingerprint,
     grid,
     nested,
@@ -15,7 +17,9 @@ from nfqdrive.trials import (
     parse_values,
     read_results,
     run_trials,
+    stale,
     summary_table,
+    write_results,
 )
 
 MOTOR = "nfqdrive.experiments.motor:trial"
@@ -117,5 +121,45 @@ def test_the_sweep_command_runs_a_grid_and_draws_its_summary(tmp_path):
     assert (tmp_path / "summary.png").exists()
     summary = (tmp_path / "summary.md").read_text()
     assert "epsilon=0.1" in summary and "epsilon=0.3" in summary and "| air | 1 |" in summary
+    write_results(tmp_path, [{**r, "code": None} for r in rows])  # from before codes were kept
+    resumed = CliRunner().invoke(app, [*args, "--grid", "epsilon=0.1,0.3"])
+    assert resumed.exit_code == 0, resumed.output
+    assert "2 finished trial(s) here were measured by other code (unrecorded" in resumed.output
+    assert "--rerun-stale" in resumed.output and "[1/" not in resumed.output  # none run again
     bad = CliRunner().invoke(app, ["sweep", "--out", str(tmp_path / "x"), "--set", "episodes"])
     assert bad.exit_code == 2 and "field=value" in bad.output
+
+
+def test_a_trial_other_code_finished_is_reported_kept_or_measured_again_keeping_the_old_row(
+        tmp_path):
+    trial = Trial("motor", MOTOR, 0, TINY)
+    first = run_trials([trial], tmp_path)
+    assert first[0]["code"] == code_version() and not stale([trial], tmp_path)
+    old = {**first[0], "code": "0123456789ab", "optimality_ratio.air": 99.0}
+    write_results(tmp_path, [old])  # as if an older nfqdrive had measured it
+    assert [r["code"] for r in stale([trial], tmp_path)] == ["0123456789ab"]
+    kept = run_trials([trial], tmp_path)
+    assert kept[0]["optimality_ratio.air"] == 99.0  # reported, not silently replaced
+    again = run_trials([trial], tmp_path, rerun_stale=True)
+    assert again[0]["code"] == code_version()
+    assert again[0]["optimality_ratio.air"] == first[0]["optimality_ratio.air"]
+    assert [r["optimality_ratio.air"] for r in read_results(tmp_path, SUPERSEDED)] == [99.0]
+    assert not stale([trial], tmp_path)
+
+
+def test_the_code_version_changes_with_the_source(tmp_path, monkeypatch):
+    import nfqdrive.trials as runner
+
+    package = tmp_path / "pkg"
+    package.mkdir()
+    (package / "trials.py").write_text("x = 1\n")
+    monkeypatch.setattr(runner, "__file__", str(package / "trials.py"))
+    runner.code_version.cache_clear()
+    try:
+        before = runner.code_version()
+        (package / "trials.py").write_text("x = 2\n")
+        runner.code_version.cache_clear()
+        assert runner.code_version() != before and len(before) == 12
+    finally:
+        monkeypatch.undo()
+        runner.code_version.cache_clear()

@@ -8,7 +8,10 @@ on Ray (started locally by ``ray.init()`` when no address is given, or joining a
 experiment, seed, every swept field, status (``ok`` or ``error`` with the error's text) and
 wall time, then the trial's figures. A failing trial is recorded, not fatal, and is run again
 next time; a finished one never is -- unless the defaults its settings override have changed
-since (a trial carries their :func:`fingerprint`; the old row stays in the table).
+since (a trial carries their :func:`fingerprint`; the old row stays in the table). Each row also
+records the :func:`code_version` that measured it: a finished row measured by other code is
+kept and reported (:func:`stale`), or measured again with ``rerun_stale`` (the row it replaces
+goes to ``superseded.parquet``).
 """
 
 from __future__ import annotations
@@ -23,12 +26,15 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from functools import cache
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 #: The results table's name in the output directory.
 RESULTS = "results.parquet"
+#: Where rows replaced by a rerun under other code are kept, in the output directory.
+SUPERSEDED = "superseded.parquet"
 BACKENDS = ("local", "ray")
 
 
@@ -62,6 +68,28 @@ def fingerprint(defaults: dict[str, Any]) -> str:
     """A short, stable hash of a JSON-able configuration (12 hex digits)."""
     text = json.dumps(defaults, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@cache
+def code_version() -> str:
+    """A short hash (12 hex digits) of this nfqdrive package's Python source, as installed in
+    this process: two rows with the same one were measured by the same code."""
+    root = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()[:12]
+
+
+def stale(trials: list[Trial], out_dir: Path, code: str | None = None) -> list[dict[str, Any]]:
+    """The finished rows of ``trials`` in ``out_dir``'s table that other code than ``code``
+    (default: :func:`code_version`) measured; a row from before versions were recorded counts
+    as other code."""
+    code = code or code_version()
+    rows = {row["key"]: row for row in read_results(out_dir)}
+    return [rows[t.key] for t in trials if rows.get(t.key, {}).get("status") == "ok"
+            and rows[t.key].get("code") != code]
 
 
 def parse_seeds(text: str) -> range:
@@ -151,6 +179,7 @@ def run_one(trial: Trial) -> dict[str, Any]:
     start = time.perf_counter()
     row: dict[str, Any] = {"experiment": trial.experiment, "seed": trial.seed,
                            "key": trial.key, "defaults": trial.defaults,
+                           "code": code_version(),
                            **{f"set.{k}": json.dumps(v)
                               for k, v in sorted(trial.settings.items())}}
     try:
@@ -164,9 +193,9 @@ def run_one(trial: Trial) -> dict[str, Any]:
     return row
 
 
-def read_results(out_dir: Path) -> list[dict[str, Any]]:
-    """The rows of ``out_dir/results.parquet`` (none if it does not exist)."""
-    path = Path(out_dir) / RESULTS
+def read_results(out_dir: Path, name: str = RESULTS) -> list[dict[str, Any]]:
+    """The rows of ``out_dir/name`` (none if it does not exist)."""
+    path = Path(out_dir) / name
     if not path.exists():
         return []
     import pyarrow.parquet as pq
@@ -174,12 +203,12 @@ def read_results(out_dir: Path) -> list[dict[str, Any]]:
     return pq.read_table(path).to_pylist()
 
 
-def write_results(out_dir: Path, rows: list[dict[str, Any]]) -> Path:
-    """All rows as ``results.parquet`` (atomically: a crash leaves the previous table)."""
+def write_results(out_dir: Path, rows: list[dict[str, Any]], name: str = RESULTS) -> Path:
+    """All rows as ``out_dir/name`` (atomically: a crash leaves the previous table)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = Path(out_dir) / RESULTS
+    path = Path(out_dir) / name
     columns = sorted({k for row in rows for k in row}, key=_column_order)
     table = pa.Table.from_pylist([{c: row.get(c) for c in columns} for row in rows])
     tmp = path.with_name(f".{path.name}.tmp")
@@ -192,15 +221,16 @@ def _column_order(name: str) -> tuple[int, str]:
     first = ["experiment", "seed", "status"]
     if name in first:
         return (first.index(name), name)
-    last = ("error", "traceback", "key", "defaults")
+    last = ("error", "traceback", "key", "defaults", "code")
     return (1 if name.startswith("set.") else 3 if name in last else 2, name)
 
 
 def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", workers: int = 1,
                address: str | None = None,
                progress: Callable[[dict[str, Any], int, int], None] | None = None,
-               ) -> list[dict[str, Any]]:
-    """Run the trials the table lacks as finished (see the module docstring); all rows."""
+               rerun_stale: bool = False) -> list[dict[str, Any]]:
+    """Run the trials the table lacks as finished (see the module docstring), and with
+    ``rerun_stale`` also those other code finished (:func:`stale`); the trials' rows."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if workers < 1:
@@ -208,11 +238,16 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = {row["key"]: row for row in read_results(out_dir)}
-    todo = [t for t in trials if rows.get(t.key, {}).get("status") != "ok"]
+    again = {row["key"] for row in stale(trials, out_dir)} if rerun_stale else set()
+    todo = [t for t in trials if rows.get(t.key, {}).get("status") != "ok" or t.key in again]
     done = 0
 
     def finished(row: dict[str, Any]) -> None:
         nonlocal done
+        if row["key"] in again:  # the replaced measurement is kept, not lost
+            superseded = read_results(out_dir, SUPERSEDED) + [rows[row["key"]]]
+            write_results(out_dir, superseded, SUPERSEDED)
+            again.discard(row["key"])
         rows[row["key"]] = row
         write_results(out_dir, list(rows.values()))
         done += 1

@@ -58,6 +58,10 @@ def sweep(
     workers: Annotated[int, typer.Option("--workers", min=1, max=256, help="Trials run at "
                                          "once (local processes, or Ray's CPUs when it is "
                                          "started here).")] = 1,
+    rerun_stale: Annotated[bool, typer.Option(
+        "--rerun-stale", help="Measure again the finished trials that other code measured "
+        "(another nfqdrive version or a changed checkout); the rows they replace are kept in "
+        "superseded.parquet. Without it they are kept and reported.")] = False,
 ) -> None:
     """Run an experiment's trials over seeds and settings into one table: results.parquet holds
     one row per trial (experiment, seed, every swept field, status, optimality ratio and
@@ -91,6 +95,13 @@ def sweep(
     trials = runner.grid(experiment, EXPERIMENTS[experiment][0], chosen, fixed, varied,
                          experiment_defaults(experiment))
     typer.echo(f"{len(trials)} trials of {experiment} on {backend} with {workers} worker(s)")
+    old = runner.stale(trials, out)
+    if old:
+        versions = ", ".join(sorted({str(row.get("code") or "unrecorded") for row in old}))
+        typer.echo(f"{len(old)} finished trial(s) here were measured by other code ({versions}; "
+                   f"this is {runner.code_version()}): " + (
+                       "measuring them again (the old rows go to superseded.parquet)"
+                       if rerun_stale else "kept; --rerun-stale measures them again"))
 
     def report(row, done: int, total: int) -> None:
         figures = ", ".join(f"{k} {v:.2f}" for k, v in row.items()
@@ -100,7 +111,7 @@ def sweep(
 
     try:
         rows = runner.run_trials(trials, out, backend=backend, workers=workers,
-                                 address=address, progress=report)
+                                 address=address, progress=report, rerun_stale=rerun_stale)
     except ImportError as exc:
         raise fail(str(exc)) from None
     plot = runner.summary_plot(rows, out / "summary.png")
