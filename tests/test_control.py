@@ -6,10 +6,12 @@ import pytest
 from nfqdrive.control import SpeedController, SpeedTask, SpeedTaskConfig
 from nfqdrive.control.drivers import RandomIntegratingController, SteeringDriver
 from nfqdrive.control.nfq_controller import (
+    CONTROLLER_KEY,
     NOMINAL_INPUT_SCALE,
     NFQController,
     untrained_q,
 )
+from nfqdrive.control.task import compress_speed_change
 from nfqdrive.plants.protocol import Reading
 
 
@@ -172,18 +174,40 @@ def test_steering_driver_explores_with_epsilon_and_is_seeded():
 
 
 def test_the_speed_change_load_signal_is_0_after_reset_then_the_change_per_decision():
-    task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
+    task = SpeedTask(SpeedTaskConfig(band=5.0, load_signal="speed_change"))
     assert task.config.state_names == ("speed_change", "u", "error", "speed")
     assert task.config.state_units[0] == "rad/s per cycle"
     ctl = RandomIntegratingController(task, rng=np.random.default_rng(0))
     ctl.reset(np.zeros(2))
-    for speed, expected in (([10.0, -3.0], [0.0, 0.0]), ([12.5, -4.0], [2.5, -1.0]),
-                            ([11.0, -4.0], [-1.5, 0.0])):
+    for speed, change in (([10.0, -3.0], [0.0, 0.0]), ([12.5, -4.0], [2.5, -1.0]),
+                          ([11.0, -4.0], [-1.5, 0.0]), ([111.0, -4.0], [100.0, 0.0])):
         ctl(Reading(current=np.array([7.0, 7.0]), speed=np.array(speed)), np.zeros(2))
-        assert ctl.last_states[:, 0].tolist() == expected
+        # compressed beyond one band: 5 asinh(change / 5)
+        np.testing.assert_allclose(ctl.last_states[:, 0], 5.0 * np.arcsinh(np.divide(change, 5)))
+    assert ctl.last_states[0, 0] == pytest.approx(18.44, abs=0.01)  # 100 rad/s in one cycle
+    assert compress_speed_change(0.5, 5.0) == pytest.approx(0.5, rel=2e-3)  # ~raw below a band
+    assert task.load_input_range(100.0) == pytest.approx(18.44, abs=0.01)
+    assert SpeedTask().load_input_range(3.0) == 3.0  # the current's range is its own
     ctl.reset(np.zeros(2))  # a new run has seen no speed yet
     ctl(Reading(current=np.zeros(2), speed=np.array([50.0, 50.0])), np.zeros(2))
     assert ctl.last_states[:, 0].tolist() == [0.0, 0.0]
     paper = SpeedTask()
     assert paper.state(Reading(current=np.array([7.0]), speed=np.array([3.0])), np.zeros(1),
                        np.zeros(1), np.array([1.0]))[0, 0] == 7.0
+
+
+def test_a_version_1_file_on_the_raw_speed_change_is_refused_one_on_the_current_read(tmp_path):
+    from nfqdrive.nfq import QFunction
+
+    for signal in ("current", "speed_change"):
+        task = SpeedTask(SpeedTaskConfig(load_signal=signal))
+        path = tmp_path / f"{signal}.npz"
+        NFQController(untrained_q(task, seed=0), task).save(path)
+        q = QFunction.load(path)
+        q.metadata[CONTROLLER_KEY]["version"] = 1  # as the nfqdrive before the compression
+        q.save(path)
+        if signal == "current":
+            assert NFQController.load(path).task.config.load_signal == "current"
+        else:
+            with pytest.raises(ValueError, match="raw speed change"):
+                NFQController.load(path)

@@ -53,6 +53,7 @@ def test_transitions_follow_the_documented_convention_and_charge_s_prime():
 def test_speed_change_transitions_hold_the_states_the_controller_saw(controller):
     from nfqdrive.control.drivers import SteeringDriver
     from nfqdrive.control.nfq_controller import NFQController, untrained_q
+    from nfqdrive.control.task import compress_speed_change
 
     task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
     ctl = (NFQController(untrained_q(task, seed=1), task, epsilon=0.3,
@@ -70,7 +71,8 @@ def test_speed_change_transitions_hold_the_states_the_controller_saw(controller)
     assert np.array_equal(states, np.concatenate(seen).reshape(-1, 4))
     assert np.array_equal(rows[0].next_states[:-2], rows[0].states[2:])  # s' is the next s
     assert rows[1].states[:2, 0].tolist() == [0.0, 0.0]  # a new run's first decision
-    assert np.allclose(rows[0].states[2:, 0], np.diff(first.speed[:-1], axis=0).ravel())
+    assert np.allclose(rows[0].states[2:, 0], compress_speed_change(
+        np.diff(first.speed[:-1], axis=0).ravel(), task.config.band))
 
 
 def test_a_speed_change_needs_the_decision_before_to_be_valid():

@@ -37,6 +37,7 @@ from nfqdrive.control.task import (
     STATE_UNITS,
     SpeedTask,
     SpeedTaskConfig,
+    compress_speed_change,
 )
 from nfqdrive.export import (
     build_host_test,
@@ -482,19 +483,21 @@ def test_speed_change_run_exercises_state0(speed_change_ctl, speed_change_run):
     reset, or none, would each change actions the exports are compared on."""
     readings, targets, ref_a, _ = speed_change_run
     ctl = speed_change_ctl
+    band = ctl.task.config.band
     ctl.reset(np.zeros(1))
     with_current = with_zero = 0
     for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
         if t in RESETS:
             # the speed change the first decision after a reset would see without the reset
-            stale = speed - ctl.previous_speed[0]
+            stale = compress_speed_change(speed - ctl.previous_speed[0], band)
             ctl.reset(np.array([RESETS[t]]))
             s = np.array([[stale, ctl.u[0], target - speed, speed]])
             assert ctl.q.greedy(s)[0] != ref_a[t], f"reset at cycle {t} not exercised"
         ctl(Reading(np.array([current]), np.array([speed])), np.array([target]))
         s = ctl.last_states.copy()
         assert ctl.last_actions[0] == ref_a[t]
-        assert s[0, 0] == (0.0 if t == 0 or t in RESETS else speed - readings[t - 1, 1])
+        assert s[0, 0] == (0.0 if t == 0 or t in RESETS
+                           else compress_speed_change(speed - readings[t - 1, 1], band))
         s[0, 0] = current
         with_current += int(ctl.q.greedy(s)[0] != ref_a[t])
         s[0, 0] = 0.0
@@ -565,6 +568,27 @@ def test_numpy_refuses_unknown_load_signal(tmp_path):
         mod.load(bad)
 
 
+def test_numpy_loader_controller_version_1(tmp_path):
+    """As NFQController.load: a version-1 file on the current reads the same, one learned on
+    the raw speed change (version 1 did not compress it) is refused."""
+    ctl = _make("tanh-linear")
+    v1 = _rewrite(ctl.save(tmp_path / "cur.npz"), tmp_path / "cur_v1.npz",
+                  {"controller_version": 1})
+    mod = _import_loader(export_numpy(ctl, tmp_path / "out")[0])
+    policy = mod.load(v1)
+    readings, targets, ref_a, ref_u = _record(ctl)
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for (current, speed), target in zip(readings, targets, strict=True):
+        outputs.append(policy.step(float(current), float(speed), float(target)))
+        actions.append(policy.last_action)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+    raw = _rewrite(_make_speed_change("sigmoid").save(tmp_path / "sc.npz"),
+                   tmp_path / "sc_v1.npz", {"controller_version": 1})
+    with pytest.raises(mod.PolicyFileError, match="raw speed change"):
+        mod.load(raw)
+
+
 def test_onnx_speed_change_metadata_and_caller_state(speed_change_ctl, speed_change_run,
                                                       tmp_path):
     """The model names the layout, and the state formed as export_onnx documents (speed
@@ -581,6 +605,11 @@ def test_onnx_speed_change_metadata_and_caller_state(speed_change_ctl, speed_cha
     assert json.loads(meta["task"])["load_signal"] == "speed_change"
     assert "speed_change [rad/s per cycle]" in model.graph.doc_string
     assert "current" not in meta["state_layout"] + model.graph.doc_string
+    # the compression and the band it needs, as a caller reads them
+    assert "band * asinh((w_t - w_(t-1)) / band) with band = 5.0 rad/s" in (
+        model.graph.doc_string)
+    band = json.loads(meta["task"])["band"]
+    assert band == speed_change_ctl.task.config.band == 5.0
     readings, targets, ref_a, ref_u = speed_change_run
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     cfg = speed_change_ctl.task.config
@@ -588,7 +617,7 @@ def test_onnx_speed_change_metadata_and_caller_state(speed_change_ctl, speed_cha
     for t, ((_, speed), target) in enumerate(zip(readings, targets, strict=True)):
         if t in RESETS:
             u, previous = RESETS[t], None
-        change = 0.0 if previous is None else speed - previous
+        change = 0.0 if previous is None else band * np.arcsinh((speed - previous) / band)
         previous = speed
         state = np.array([[change, u, target - speed, speed]], dtype=np.float32)
         _, a, du = sess.run(None, {"state": state})
@@ -620,12 +649,16 @@ def test_c_header_names_load_signal(tmp_path):
     assert '#define WHEEL_LOAD_SIGNAL "speed_change"' in sc
     assert "#define WHEEL_SPEED_CHANGE_INPUT 1" in sc
     assert " *   [0] speed_change [rad/s per cycle]: speed change since the last decision" in sc
+    assert "band * asinhf((speed_rad_s - previous_speed) / band)" in sc
+    assert "#define WHEEL_BAND_RAD_S (5.e+00f)" in sc
+    assert "(expf, asinhf, isfinite)" in sc
     assert "[0] current" not in sc
     cur = generate_c(fold(_make("untrained")), "wheel")["wheel.h"]
     assert '#define WHEEL_LOAD_SIGNAL "current"' in cur
     assert "#define WHEEL_SPEED_CHANGE_INPUT 0" in cur
     assert " *   [0] current [A]: measured armature current I" in cur
     assert "speed_change [" not in cur
+    assert "asinhf" not in cur
 
 
 @needs_gcc
@@ -633,7 +666,9 @@ def test_c_speed_change_strict_flags(tmp_path):
     """The speed-change step (the struct's previous speed) stays clean under MCU warnings."""
     export_c(_make_speed_change("sigmoid"), tmp_path, "left_wheel")
     source = (tmp_path / "left_wheel.c").read_text()
-    assert "ctl->has_previous ? speed_rad_s - ctl->previous_speed : 0.0f" in source
+    assert re.search(r"state\[0\] = ctl->has_previous\s*\?\s*LEFT_WHEEL_BAND_RAD_S\s*\*\s*"
+                     r"asinhf\(\(speed_rad_s - ctl->previous_speed\) / LEFT_WHEEL_BAND_RAD_S\)"
+                     r"\s*:\s*0\.0f;", source)
     subprocess.run(["gcc", *STRICT_CFLAGS, *MCU_CFLAGS, "-c", "left_wheel.c"], cwd=tmp_path,
                    check=True, capture_output=True)
 
@@ -673,6 +708,74 @@ def test_c_speed_change_held_cycle_keeps_previous_speed(speed_change_ctl, speed_
                                np.array([target]))[0]))
         ref_a.append(int(ctl.last_actions[0]))
     _assert_sequence(arr[0::2, 0].astype(int), arr[0::2, 1], np.array(ref_a), np.array(ref_u))
+
+
+# Jumps of 20 bands in one cycle (a free wheel at a step in U): the speed-change input is
+# then compressed far from the raw change (band * asinh(20) = 3.7 bands), and on many of
+# these readings the raw change would pick another action.
+JUMP_BANDS = 20.0
+
+
+def _jump_cases(ctl: NFQController) -> list[tuple[float, float, float, float]]:
+    """(u0, first speed, second speed, target) after a reset, the speeds 20 bands apart."""
+    jump = JUMP_BANDS * ctl.task.config.band
+    return [(u0, w0, w0 + sign * jump, target)
+            for u0 in (-0.625, -0.25, 0.25, 0.625) for w0 in (-60.0, -20.0, 20.0)
+            for sign in (1.0, -1.0) for target in (-80.0, -30.0, 0.0, 30.0, 80.0)]
+
+
+def _jump_reference(ctl: NFQController):
+    """The controller on the jump cases: actions and outputs of both steps of each, the
+    compressed state[0] of each second step, and how many second steps the raw change would
+    decide differently."""
+    band = ctl.task.config.band
+    actions, outputs, compressed, raw_differs = [], [], [], 0
+    for u0, w0, w1, target in _jump_cases(ctl):
+        ctl.reset(np.array([u0]))
+        for w in (w0, w1):
+            outputs.append(float(ctl(Reading(np.zeros(1), np.array([w])),
+                                     np.array([target]))[0]))
+            actions.append(int(ctl.last_actions[0]))
+        s = ctl.last_states.copy()
+        assert s[0, 0] == compress_speed_change(w1 - w0, band)
+        assert abs(s[0, 0]) == pytest.approx(band * np.arcsinh(JUMP_BANDS))
+        compressed.append(s[0, 0])
+        s[0, 0] = w1 - w0
+        raw_differs += int(ctl.q.greedy(s)[0] != actions[-1])
+    return np.array(actions), np.array(outputs), np.array(compressed), raw_differs
+
+
+def test_numpy_speed_change_large_jump_is_compressed(speed_change_ctl, tmp_path):
+    """A 20-band speed change in one cycle enters the state compressed, as in the controller:
+    state[0] = band * asinh(change / band), not the raw change."""
+    ref_a, ref_u, ref_s0, raw_differs = _jump_reference(speed_change_ctl)
+    assert raw_differs >= 20, raw_differs  # the raw change would fail the comparison
+    policy = _import_loader(export_numpy(speed_change_ctl, tmp_path)[0]).load()
+    actions, outputs, state0 = [], [], []
+    for u0, w0, w1, target in _jump_cases(speed_change_ctl):
+        policy.reset(u0)
+        for w in (w0, w1):
+            outputs.append(policy.step(0.0, w, target))
+            actions.append(policy.last_action)
+        state0.append(policy._state[0])  # the state the last step decided on
+    np.testing.assert_array_equal(state0, ref_s0)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+@needs_gcc
+def test_c_speed_change_large_jump_is_compressed(speed_change_ctl, speed_change_c_build):
+    """The C step compresses a 20-band speed change as the controller does (the decisions
+    after each jump, many of which the raw change would change)."""
+    ref_a, ref_u, _, raw_differs = _jump_reference(speed_change_ctl)
+    assert raw_differs >= 20, raw_differs
+    lines = "".join(f"reset {u0!r}\n0 {w0!r} {target!r}\n0 {w1!r} {target!r}\n"
+                    for u0, w0, w1, target in _jump_cases(speed_change_ctl))
+    out = subprocess.run([str(speed_change_c_build), "step", "0"], input=lines,
+                         capture_output=True, text=True, check=True).stdout
+    arr = np.loadtxt(io.StringIO(out), ndmin=2)
+    # U restarts at each reset, so only a case's two steps accumulate rounding
+    np.testing.assert_array_equal(arr[:, 0].astype(int), ref_a)
+    np.testing.assert_allclose(arr[:, 1], ref_u, rtol=0, atol=2 * 2.0**-23)
 
 
 # --------------------------------------------------------------------------- command

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nfqdrive import episodes
-from nfqdrive.control.task import SpeedTask
+from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.evaluation.tasks import SteadyStateMap
 from nfqdrive.learning.identify import (
     NOISE_BANDS,
@@ -54,7 +54,7 @@ def test_the_experiment_moves_u_only_by_the_actions_and_every_cycle_is_a_transit
     assert traj.u.max() == 1.0 and traj.u.min() == -1.0
     assert ident.reachable_speed == pytest.approx(100.0, rel=0.01)
     assert ident.current_range > 1.5  # the reversal's current (2 u - 0.01 w)
-    magnitudes = ident.input_magnitudes()
+    magnitudes = ident.input_magnitudes(task)
     assert magnitudes[2] == pytest.approx(ident.reachable_speed / 2.4)
 
 
@@ -62,8 +62,11 @@ def test_it_measures_the_largest_speed_change_for_the_speed_change_input():
     ident = identify(DCMotor(load="air"), SpeedTask(), seed=0)
     largest = np.max(np.abs(np.diff(ident.trajectory.speed, axis=0)))
     assert ident.speed_change_range == largest > 0.3 * ident.reachable_speed  # the reversal
-    assert ident.input_magnitudes("speed_change")[0] == pytest.approx(0.5 * largest)
-    assert ident.input_magnitudes()[0] == pytest.approx(0.5 * ident.current_range)
+    # the speed change's input scale is half its compressed range (band * asinh(x / band))
+    changes = SpeedTask(SpeedTaskConfig(band=2.0, load_signal="speed_change"))
+    assert ident.input_magnitudes(changes)[0] == pytest.approx(
+        0.5 * 2.0 * np.arcsinh(largest / 2.0))
+    assert ident.input_magnitudes(SpeedTask())[0] == pytest.approx(0.5 * ident.current_range)
     assert ident.to_dict()["speed_change_range_rad_s"] == largest
 
 

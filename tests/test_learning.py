@@ -217,7 +217,8 @@ def test_the_first_collection_round_is_what_collect_gives_for_the_same_controlle
                     nfq=NFQConfig(hidden=(6, 5), epochs=2))
     result = learn(DCMotor(), SpeedTaskConfig(), recipe, seed=3)
     start = NFQController(start_network(result.controller.task, recipe, 3,
-                                        result.identification.input_magnitudes()),
+                                        result.identification.input_magnitudes(
+                                            result.controller.task)),
                           result.controller.task)
     path = tmp_path / "start.npz"
     start.save(path)
@@ -335,7 +336,9 @@ def test_a_logs_header_gives_train_the_band_the_run_controlled_to():
     np.testing.assert_allclose(read.input_magnitudes[[0, 2]], [2.0, 40.0])
     changes = {**header, "task": SpeedTaskConfig(load_signal="speed_change").to_dict()}
     changes["identification"] = {**header["identification"], "speed_change_range_rad_s": 12.0}
-    assert log_task(changes, rows).input_magnitudes[0] == 6.0  # half the change's range
+    # half the change's range compressed by the band it runs with (3.3 rad/s)
+    assert log_task(changes, rows).input_magnitudes[0] == pytest.approx(
+        0.5 * 3.3 * np.arcsinh(12.0 / 3.3))
     bare = log_task({}, rows)  # a log from elsewhere: the paper's task, the data's span
     assert bare.task.band == 5.0 and bare.input_magnitudes is None and bare.target_limit == 2.0
     assert bare.time_constant == 0.0

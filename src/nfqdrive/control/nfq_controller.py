@@ -15,7 +15,9 @@ from nfqdrive.plants.protocol import Reading
 #: ``QFunction.metadata`` key under which a controller file stores its task.
 CONTROLLER_KEY = "controller"
 CONTROLLER_KIND = "nfq-integrating-speed"
-CONTROLLER_VERSION = 1
+CONTROLLER_VERSION = 2
+# Version 1 fed the speed-change load signal raw; version 2 compresses it beyond one band
+# (task.compress_speed_change). A version-1 file on the current reads the same.
 
 #: Nominal magnitudes of (I [A], U, E [rad/s], w [rad/s], dU) for a network that has not seen
 #: data yet: they put an untrained network's inputs in the same range as a trained one's.
@@ -114,10 +116,14 @@ class NFQController:
         info = q.metadata.get(CONTROLLER_KEY)
         if not isinstance(info, dict) or info.get("kind") != CONTROLLER_KIND:
             raise ValueError(f"{path} holds a Q-function but no NFQ speed controller")
-        if info.get("version") != CONTROLLER_VERSION:
+        version = info.get("version")
+        raw_speed_change = version == 1 and info["task"].get("load_signal") == "speed_change"
+        if version not in (1, CONTROLLER_VERSION) or raw_speed_change:
             raise ValueError(
-                f"{path} is controller version {info.get('version')!r}; this nfqdrive reads "
-                f"version {CONTROLLER_VERSION}"
+                f"{path} is controller version {version!r}"
+                + (" learned on the raw speed change, which this nfqdrive compresses: learn "
+                   "or train it again" if raw_speed_change else
+                   f"; this nfqdrive reads version {CONTROLLER_VERSION} (and 1 on the current)")
             )
         return cls(q, SpeedTaskConfig.from_dict(info["task"]), **kwargs)
 

@@ -23,8 +23,18 @@ STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
 LOAD_SIGNALS = {
     "current": ("current", "A", "measured armature current I"),
     "speed_change": ("speed_change", "rad/s per cycle",
-                     "speed change since the last cycle, w_t - w_(t-1)"),
+                     "speed change since the last cycle, compressed beyond one band: "
+                     "band * asinh((w_t - w_(t-1)) / band)"),
 }
+
+
+def compress_speed_change(change: np.ndarray | float, band: float) -> np.ndarray:
+    """The speed-change input (rad/s per cycle) for a raw change ``w_t - w_(t-1)`` (rad/s per
+    cycle) and the task's band (rad/s): ``band * asinh(change / band)``, the change itself up
+    to about one band per cycle and growing with its logarithm beyond. Loaded wheels change by
+    a few bands per cycle and a free one by tens at a step in U; scaled linearly by the largest,
+    the loaded drives' changes would shrink to a sliver of the network's input range."""
+    return band * np.arcsinh(np.asarray(change, dtype=float) / band)
 
 
 @dataclass(frozen=True)
@@ -51,8 +61,9 @@ class SpeedTaskConfig:
     load_signal: str = "current"
     """The state's first input: ``"current"``, the measured armature current I in A (the
     paper), or ``"speed_change"``, the speed change since the last decision w_t - w_{t-1} in
-    rad/s per cycle (0 at a controller's first decision after ``reset``), which tells loads
-    apart where the current cannot."""
+    rad/s per cycle (0 at a controller's first decision after ``reset``), compressed beyond
+    one band per cycle (:func:`compress_speed_change`), which tells loads apart where the
+    current cannot."""
     state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
     """Names of the state columns (the first by :attr:`load_signal`; U normalised, E and w in
     rad/s)."""
@@ -136,10 +147,19 @@ class SpeedTask:
     def load_input(self, current: np.ndarray, speed: np.ndarray,
                    previous_speed: np.ndarray) -> np.ndarray:
         """The state's first input from the current (A), the speed (rad/s) and the speed at
-        the decision before (rad/s): the current, or ``speed - previous_speed``."""
+        the decision before (rad/s): the current, or ``speed - previous_speed`` compressed
+        (:func:`compress_speed_change`)."""
         if self.config.speed_change_input:
-            return np.asarray(speed, dtype=float) - previous_speed
+            return compress_speed_change(np.asarray(speed, dtype=float) - previous_speed,
+                                         self.config.band)
         return np.asarray(current, dtype=float)
+
+    def load_input_range(self, signal_range: float) -> float:
+        """The largest |first input| for a load signal reaching +- ``signal_range`` (the
+        current in A, or the raw speed change in rad/s per cycle, as identified)."""
+        if self.config.speed_change_input:
+            return float(compress_speed_change(signal_range, self.config.band))
+        return float(signal_range)
 
     @staticmethod
     def state_from(load_input: np.ndarray, u: np.ndarray, target: np.ndarray,

@@ -2,9 +2,9 @@
 
 Each export reproduces :class:`~nfqdrive.control.nfq_controller.NFQController`'s greedy
 decisions for the same controller file: state (load signal -- the current I [A], or the speed
-change since the last cycle [rad/s] for a controller learned over several loads -- U,
-E = target - speed [rad/s], speed [rad/s]), action argmin_a Q (ties: lowest index), output
-U <- clip(U + dU[a]).
+change since the last cycle [rad/s], compressed beyond one band, for a controller learned
+over several loads -- U, E = target - speed [rad/s], speed [rad/s]), action argmin_a Q
+(ties: lowest index), output U <- clip(U + dU[a]).
 See docs/export.md for how to call each one and what agreement is guaranteed.
 """
 

@@ -57,11 +57,15 @@ def _vector(name: str, v: np.ndarray, comment: str) -> str:
 # What each state column is, beside the task's names and units (SpeedTaskConfig.state_names,
 # .state_units). Column 0 depends on the controller's load signal, and the C step forms it
 # from different inputs: the current argument, or the speed and the struct's memory of the
-# speed at the previous step.
+# speed at the previous step, compressed beyond one band as task.compress_speed_change does.
+# "{UNAME}" and "{band}" are filled in per controller.
 _LOAD_MEANING = {
     "current": "measured armature current I (the current_a argument)",
-    "speed_change": ("speed change since the last decision (speed_rad_s minus the struct's "
-                     "previous_speed; 0 at the first step after reset)"),
+    "speed_change": ("speed change since the last decision, compressed beyond one band: "
+                     "band * asinhf((speed_rad_s - previous_speed) / band), band = "
+                     "{UNAME}_BAND_RAD_S = {band} rad/s, previous_speed the struct's (the "
+                     "change itself up to about one band per cycle, growing with its "
+                     "logarithm beyond); 0 at the first step after reset"),
 }
 _STATE_MEANING = (
     "integrated output U before this cycle's step (the struct's u)",
@@ -72,23 +76,35 @@ _STATE_MEANING = (
 _LOAD_INPUT = {
     "current": "    state[0] = current_a; /* A */",
     "speed_change": (
-        "    /* rad/s per cycle since the last decision, 0 at the first after reset; current_a\n"
-        "     * is not an input of this controller (only checked to be finite above) */\n"
-        "    state[0] = ctl->has_previous ? speed_rad_s - ctl->previous_speed : 0.0f;"),
+        "    /* rad/s per cycle since the last decision, compressed beyond one band as the\n"
+        "     * Python controller's (band * asinh(change / band)), 0 at the first after reset;\n"
+        "     * current_a is not an input of this controller (only checked to be finite above) */\n"
+        "    state[0] = ctl->has_previous\n"
+        "        ? {UNAME}_BAND_RAD_S\n"
+        "          * asinhf((speed_rad_s - ctl->previous_speed) / {UNAME}_BAND_RAD_S)\n"
+        "        : 0.0f;"),
 }
 # The header's note on NAME_step, per load signal.
 _STEP_NOTE = {
     "current": " * This controller's state[0] is current_a.",
     "speed_change": (
         " * This controller's state[0] is the speed change since the previous decision\n"
-        " * (ctl->previous_speed; reset clears it, so the first step after reset sees 0), not\n"
-        " * the current: current_a only has to be finite."),
+        " * (ctl->previous_speed; reset clears it, so the first step after reset sees 0),\n"
+        " * compressed beyond one band: band * asinhf(change / band), band =\n"
+        " * {UNAME}_BAND_RAD_S. It is not the current: current_a only has to be finite."),
+}
+# The maths functions the firmware part calls, per load signal (the header's first lines).
+_MATH_FUNCTIONS = {
+    "current": "expf, isfinite",
+    "speed_change": "expf, asinhf, isfinite",
 }
 
 
-def _state_layout(policy: FoldedPolicy) -> str:
+def _state_layout(policy: FoldedPolicy, uname: str) -> str:
     """The header's state-layout lines, "[i] name [unit]: meaning", wrapped to 90 columns."""
-    meanings = (_LOAD_MEANING[policy.load_signal], *_STATE_MEANING)
+    load = _LOAD_MEANING[policy.load_signal].format(UNAME=uname,
+                                                    band=f"{policy.task_config.band:g}")
+    meanings = (load, *_STATE_MEANING)
     lines = []
     for i, (nm, un, what) in enumerate(zip(policy.state_names, policy.state_units, meanings,
                                            strict=True)):
@@ -156,7 +172,8 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         q_expr = f"(1.0f / (1.0f + expf(-z))) / {ts}"
     else:
         q_expr = f"z / {ts}"
-    layout = _state_layout(policy)
+    layout = _state_layout(policy, uname)
+    band = policy.task_config.band
     acts = ", ".join(f"[{i}] {v:+g}" for i, v in enumerate(policy.action_values))
     summary = "-".join(map(str, [4, *sizes])) + " (state inputs, tanh hidden units, " + (
         f"{policy.output} output)")
@@ -172,8 +189,10 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         "tanh_def": _TANH_DEF if policy.rest else "",
         "load_signal": policy.load_signal,
         "speed_change": int(policy.load_signal == "speed_change"),
-        "load_input": _LOAD_INPUT[policy.load_signal],
-        "step_note": _STEP_NOTE[policy.load_signal],
+        "band": f"{band:g}", "band_c": c_float(band),
+        "math_functions": _MATH_FUNCTIONS[policy.load_signal],
+        "load_input": _LOAD_INPUT[policy.load_signal].format(UNAME=uname),
+        "step_note": _STEP_NOTE[policy.load_signal].format(UNAME=uname),
         "state_line": " ".join(policy.state_names),
     }
     return {

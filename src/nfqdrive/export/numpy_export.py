@@ -23,8 +23,9 @@ def export_numpy(controller: NFQController, out_dir: Path, name: str = "nfq_poli
     version), so ``import NAME; NAME.load().step(current_A, speed_rad_s, target_rad_s)`` runs
     on any host with NumPy, without nfqdrive or PyTorch. The loader forms the state's first
     column by the file's task "load_signal" (the current in A, or for "speed_change" the
-    speed minus the previous step's, rad/s per cycle, remembered by the loader), so ``step``
-    takes the same readings for every controller. Returns the paths written.
+    speed minus the previous step's, remembered by the loader, compressed beyond the task's
+    band: ``band * asinh(change / band)`` in rad/s per cycle), so ``step`` takes the same
+    readings for every controller. Returns the paths written.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

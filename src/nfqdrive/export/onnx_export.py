@@ -37,12 +37,19 @@ def _require_onnx() -> Any:
 
 
 # How the caller forms state[0] beyond LOAD_SIGNALS' one-line meaning: the speed change needs
-# the caller to remember the speed of its previous decision, which the graph cannot.
+# the caller to remember the speed of its previous decision, which the graph cannot, and the
+# task's band ("{band}": filled in per controller, also in the metadata "task").
 _FORMED_BY = {
     "current": "",
-    "speed_change": (" (the caller keeps the speed of its previous decision; 0 at the first "
-                     "decision after a reset)"),
+    "speed_change": (" with band = {band} rad/s (the task's band) and w_(t-1) the speed at "
+                     "the caller's previous decision, which the caller keeps; 0 at the first "
+                     "decision after a reset"),
 }
+
+
+def formed_by(policy: FoldedPolicy) -> str:
+    """How the caller forms state[0], after LOAD_SIGNALS' meaning (the graph's doc string)."""
+    return _FORMED_BY[policy.load_signal].format(band=repr(policy.task_config.band))
 
 
 def state_layout(policy: FoldedPolicy) -> str:
@@ -98,7 +105,7 @@ def build_model(policy: FoldedPolicy, *, producer_version: str = "") -> Any:
         initializer=inits,
         doc_string=(
             f"Greedy NFQ speed policy. Input {INPUT} (N, 4) float32: {layout}; "
-            f"{policy.state_names[0]} = {policy.load_meaning}{_FORMED_BY[policy.load_signal]}; "
+            f"{policy.state_names[0]} = {policy.load_meaning}{formed_by(policy)}; "
             f"E = target - speed. Outputs {OUTPUT_Q} (N, {n}) Q in cost units (lower is better), "
             f"{OUTPUT_ACTION} (N,) int64 argmin (ties: lowest index), {OUTPUT_DU} (N,) dU. "
             f"The caller integrates U <- clip(U + dU, {policy.u_min}, {policy.u_max})."),
@@ -129,9 +136,11 @@ def export_onnx(controller: NFQController, out_dir: Path, name: str = "nfq_polic
     Input ``state``: float32 (N, 4) = (load signal, U [normalised], E = target - speed
     [rad/s], speed [rad/s]). The caller forms state[0] by the controller's layout
     (``task.load_signal``, also in the metadata ``load_signal`` and ``state_layout``): the
-    measured current in A for "current"; for "speed_change" the speed minus the speed at the
-    caller's previous decision, rad/s per cycle, 0 at the first decision after a reset (the
-    graph is stateless, so that memory stays with the caller, like U).
+    measured current in A for "current"; for "speed_change" the speed change since the
+    caller's previous decision compressed beyond one band, ``band * asinh((speed -
+    previous_speed) / band)`` in rad/s per cycle with the task's band in rad/s (the metadata
+    ``task``'s "band", also stated in the graph's doc string), 0 at the first decision after
+    a reset (the graph is stateless, so that memory stays with the caller, like U).
 
     Outputs ``q_values`` float32 (N, n_actions) in cost units, ``action`` int64 (N,) =
     argmin (ties: lowest index) and ``du`` float32 (N,) = dU of that action. The integrator

@@ -111,7 +111,7 @@ class GrowingBatch:
                                                   plant.n_motors, self.limits,
                                                   recipe.low_target_share)
         self.q0 = start_network(self.task, recipe, streams.network_seed,
-                                ident.input_magnitudes(self.task.config.load_signal))
+                                ident.input_magnitudes(self.task))
         self.controller = NFQController(self.q0, self.task, epsilon=recipe.epsilon,
                                         rng=streams.exploration)
         measured = episodes_lib.transitions(ident.trajectory, self.task)

@@ -192,10 +192,12 @@ class Identification:
         measured)."""
         return default_band(self.reachable_speed, self.speed_noise)
 
-    def input_magnitudes(self, load_signal: str = "current") -> np.ndarray:
+    def input_magnitudes(self, task: SpeedTask) -> np.ndarray:
         """Nominal network input magnitudes (load signal [A or rad/s per cycle], U, E [rad/s],
-        w [rad/s], dU) for this drive, the first for the task's ``load_signal``."""
-        return nominal_magnitudes(self.reachable_speed, self.load_signal_range(load_signal))
+        w [rad/s], dU) for this drive, the first for ``task``'s load signal (its input
+        range: :meth:`SpeedTask.load_input_range`)."""
+        signal = self.load_signal_range(task.config.load_signal)
+        return nominal_magnitudes(self.reachable_speed, task.load_input_range(signal))
 
     def target_limits(self, fraction: float, n_motors: int,
                       limit: float | None = None) -> np.ndarray:
@@ -249,9 +251,9 @@ def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
 
 def nominal_magnitudes(reachable_speed: float, load_signal_range: float) -> np.ndarray:
     """The network's nominal input magnitudes (load signal, U, E [rad/s], w [rad/s], dU) for a
-    drive of this reachable speed (rad/s) whose load signal reached +- ``load_signal_range``
-    (the current range in A, or the speed-change range in rad/s per cycle), e.g. from a log's
-    header."""
+    drive of this reachable speed (rad/s) whose first input reached +- ``load_signal_range``
+    (the current range in A, or the compressed speed change's in rad/s per cycle:
+    :meth:`SpeedTask.load_input_range`), e.g. from a log's header."""
     speed = float(reachable_speed) * SPEED_SHARE
     return np.array([max(float(load_signal_range) * CURRENT_SHARE, 1e-3), 0.5, speed, speed,
                      0.15])

@@ -81,7 +81,8 @@ def log_task(metadata: dict, transitions: Transitions, band: float | None = None
     signal_range = LOAD_SIGNAL_RANGE_KEYS[task.load_signal]
     if {"reachable_speed_rad_s", signal_range} <= identified.keys():
         magnitudes = nominal_magnitudes(identified["reachable_speed_rad_s"],
-                                        identified[signal_range])
+                                        SpeedTask(task).load_input_range(
+                                            identified[signal_range]))
     per_motor = tuple(float(v) for v in metadata.get("target_limits_rad_s") or ())
     return LogTask(task, float(metadata.get("cycle_time_s", PAPER_CYCLE_TIME)), float(limit),
                    magnitudes, float(identified.get("time_constant_s") or 0.0), per_motor)

@@ -21,10 +21,12 @@ controller file names it (task "load_signal"; files without the key are "current
 ``policy.load_signal`` / ``policy.state_names`` / ``policy.state_units`` tell which:
 
 - "current": the measured armature current I in A (the paper's layout);
-- "speed_change": speed - the speed at the previous ``step``, rad/s per cycle (0 at the
-  first step after ``reset``); ``step`` keeps that speed itself, the ``current`` argument
-  is then not an input (it is still checked to be finite, so the call is the same for
-  every controller).
+- "speed_change": the speed change since the previous ``step``, compressed beyond one band
+  per cycle: ``band * asinh((speed - previous_speed) / band)`` in rad/s per cycle, with the
+  task's band in rad/s (``policy.task["band"]``), so the change itself up to about one band
+  and growing with its logarithm beyond; 0 at the first step after ``reset``. ``step``
+  keeps the previous speed itself; the ``current`` argument is then not an input (it is
+  still checked to be finite, so the call is the same for every controller).
 
 ``step`` takes the same three readings for both, so code calling it need not know which.
 """
@@ -42,11 +44,13 @@ from typing import Any
 import numpy as np
 
 #: The controller file format this loader reads (nfqdrive's QFunction file, version 1, with
-#: an integrating speed controller in its metadata). Other formats and versions are refused.
+#: an integrating speed controller in its metadata, version 2). Other formats and versions
+#: are refused, except controller version 1 on the current, which reads the same: version 1
+#: fed the speed-change input raw, version 2 compresses it (LOAD_SIGNALS).
 FORMAT_NAME = "nfqdrive.qfunction"
 FORMAT_VERSION = 1
 CONTROLLER_KIND = "nfq-integrating-speed"
-CONTROLLER_VERSION = 1
+CONTROLLER_VERSION = 2
 
 #: State columns in order, with units, of the paper's layout (load signal "current"). A
 #: file's own layout is ``Policy.state_names`` / ``Policy.state_units``: only the first column
@@ -58,7 +62,8 @@ STATE_UNITS = ("A", "normalised", "rad/s", "rad/s")
 LOAD_SIGNALS = {
     "current": ("current", "A", "measured armature current I"),
     "speed_change": ("speed_change", "rad/s per cycle",
-                     "speed change since the last cycle, w_t - w_(t-1)"),
+                     "speed change since the last cycle, compressed beyond one band: "
+                     "band * asinh((w_t - w_(t-1)) / band)"),
 }
 #: What a task without "load_signal" (a file written before the key existed) means.
 DEFAULT_LOAD_SIGNAL = "current"
@@ -103,6 +108,11 @@ class Policy:
         self.state_names = (name, *STATE_NAMES[1:])
         self.state_units = (unit, *STATE_UNITS[1:])
         self._speed_change = self.load_signal == "speed_change"
+        # The task's band (rad/s): the speed-change input is compressed beyond it.
+        self._band = float(task["band"]) if self._speed_change else math.nan
+        if self._speed_change and not (math.isfinite(self._band) and self._band > 0.0):
+            raise PolicyFileError(f"the task's band must be finite and > 0 rad/s, got "
+                                  f"{task['band']!r}")
         self.target_scale = float(target_scale)
         self.output = activations[-1]
         # Fold input scaling, the action input and the sigmoid's 0.5 factors into the weights,
@@ -178,7 +188,8 @@ class Policy:
         (rad/s) in, the next amplifier input u = U (normalised) out.
 
         state[0] is ``current`` or, for load signal "speed_change", ``speed`` minus the speed
-        of the previous step (0 at the first after ``reset``). All three readings must be
+        of the previous step compressed beyond one band, ``band * asinh(change / band)``
+        (0 at the first step after ``reset``). All three readings must be
         finite for either layout (ValueError otherwise, and nothing changes): one rule for
         every controller file, as the C export's.
         """
@@ -188,7 +199,8 @@ class Policy:
         s = self._state
         if self._speed_change:
             previous = speed if self.previous_speed is None else self.previous_speed
-            s[0] = speed - previous
+            # as nfqdrive.control.task.compress_speed_change, operation for operation
+            s[0] = self._band * np.arcsinh((speed - previous) / self._band)
         else:
             s[0] = current
         self.previous_speed = float(speed)
@@ -242,10 +254,18 @@ def load(path: str | os.PathLike[str] | None = None) -> Policy:
     info = (header.get("metadata") or {}).get("controller")
     if not isinstance(info, dict) or info.get("kind") != CONTROLLER_KIND:
         raise PolicyFileError(f"{path} holds a Q-function but no NFQ speed controller")
-    if info.get("version") != CONTROLLER_VERSION:
+    version = info.get("version")
+    task = info.get("task")
+    raw_speed_change = (version == 1 and isinstance(task, dict)
+                        and task.get("load_signal") == "speed_change")
+    if raw_speed_change:
         raise PolicyFileError(
-            f"{path} is controller version {info.get('version')!r}; this loader reads "
-            f"version {CONTROLLER_VERSION}")
+            f"{path} is controller version 1, learned on the raw speed change, which this "
+            f"loader compresses (version {CONTROLLER_VERSION}): learn or train it again")
+    if version not in (1, CONTROLLER_VERSION):
+        raise PolicyFileError(
+            f"{path} is controller version {version!r}; this loader reads version "
+            f"{CONTROLLER_VERSION} (and 1 on the current)")
     try:
         acts = [str(a) for a in header["activations"]]
         layers = [(np.asarray(arrays[f"W{i}"], dtype=np.float64),
