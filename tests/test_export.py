@@ -201,6 +201,17 @@ def _assert_sequence(actions, outputs, ref_actions, ref_outputs) -> None:
     np.testing.assert_allclose(outputs, ref_outputs, rtol=0, atol=len(outputs) * 2.0**-23)
 
 
+def _replay(policy, readings, targets) -> tuple[list[int], list[float]]:
+    """The NumPy loader's actions and outputs over a recording of :func:`_record`, from a
+    reset at U = 0."""
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for (current, speed), target in zip(readings, targets, strict=True):
+        outputs.append(policy.step(float(current), float(speed), float(target)))
+        actions.append(policy.last_action)
+    return actions, outputs
+
+
 def _rewrite(src: Path, dst: Path, header_changes=None, drop=()) -> Path:
     """Copy a controller file with header fields changed or array entries dropped
     (``{"task": dict}`` replaces the controller's task configuration)."""
@@ -551,12 +562,7 @@ def test_numpy_old_task_without_load_signal_is_current(tmp_path):
     assert policy.load_signal == "current"
     assert policy.state_names == STATE_NAMES and policy.state_units == STATE_UNITS
     readings, targets, ref_a, ref_u = _record(NFQController.load(old))
-    policy.reset(0.0)
-    actions, outputs = [], []
-    for (current, speed), target in zip(readings, targets, strict=True):
-        outputs.append(policy.step(float(current), float(speed), float(target)))
-        actions.append(policy.last_action)
-    _assert_sequence(actions, outputs, ref_a, ref_u)
+    _assert_sequence(*_replay(policy, readings, targets), ref_a, ref_u)
 
 
 def test_numpy_refuses_unknown_load_signal(tmp_path):
@@ -577,12 +583,7 @@ def test_numpy_loader_controller_version_1(tmp_path):
     mod = _import_loader(export_numpy(ctl, tmp_path / "out")[0])
     policy = mod.load(v1)
     readings, targets, ref_a, ref_u = _record(ctl)
-    policy.reset(0.0)
-    actions, outputs = [], []
-    for (current, speed), target in zip(readings, targets, strict=True):
-        outputs.append(policy.step(float(current), float(speed), float(target)))
-        actions.append(policy.last_action)
-    _assert_sequence(actions, outputs, ref_a, ref_u)
+    _assert_sequence(*_replay(policy, readings, targets), ref_a, ref_u)
     raw = _rewrite(_make_speed_change("sigmoid").save(tmp_path / "sc.npz"),
                    tmp_path / "sc_v1.npz", {"controller_version": 1})
     with pytest.raises(mod.PolicyFileError, match="raw speed change"):

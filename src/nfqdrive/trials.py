@@ -86,8 +86,12 @@ def stale(trials: list[Trial], out_dir: Path, code: str | None = None) -> list[d
     """The finished rows of ``trials`` in ``out_dir``'s table that other code than ``code``
     (default: :func:`code_version`) measured; a row from before versions were recorded counts
     as other code."""
-    code = code or code_version()
-    rows = {row["key"]: row for row in read_results(out_dir)}
+    return _stale({row["key"]: row for row in read_results(out_dir)}, trials,
+                  code or code_version())
+
+
+def _stale(rows: dict[str, dict[str, Any]], trials: list[Trial], code: str
+           ) -> list[dict[str, Any]]:
     return [rows[t.key] for t in trials if rows.get(t.key, {}).get("status") == "ok"
             and rows[t.key].get("code") != code]
 
@@ -238,7 +242,8 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = {row["key"]: row for row in read_results(out_dir)}
-    again = {row["key"] for row in stale(trials, out_dir)} if rerun_stale else set()
+    again = ({row["key"] for row in _stale(rows, trials, code_version())} if rerun_stale
+             else set())
     todo = [t for t in trials if rows.get(t.key, {}).get("status") != "ok" or t.key in again]
     done = 0
 

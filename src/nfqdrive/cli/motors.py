@@ -156,20 +156,18 @@ def sim_board(
     typer.echo(f"sim-board stopped after {sets} SETs", err=True)
 
 
-def _target_limit(max_target: float | None, reachable: float, fraction: float,
-                  plant: Any = None) -> float:
-    """The training target range, rad/s: ``--max-target`` (checked against what the plant can
-    do) or the recipe's share of the identified reachable speed."""
+def _check_max_target(max_target: float | None, plant: Any = None) -> None:
+    """``--max-target`` (rad/s), if given, is a speed within what ``plant`` can do (checked
+    against the plant once it is open), or a BadParameter."""
     from nfqdrive.plants.model import drive_models
 
     if max_target is None:
-        return fraction * reachable
+        return
     if not (math.isfinite(max_target) and 0 < max_target <= MAX_SPEED):
         raise typer.BadParameter(f"must be a speed in rad/s, > 0 and <= {MAX_SPEED:g}, "
                                  f"got {max_target:g}", param_hint="--max-target")
     if plant is not None:
         check_speeds([max_target], plant, drive_models(plant), "--max-target")
-    return max_target
 
 
 def _check_band(band: float | None) -> None:
@@ -297,7 +295,7 @@ def collect(
 
     _check_options(plant, cycle_time, timeout, speed_limit, current_limit, no_limits)
     _check_band(band)
-    _target_limit(max_target, 1.0, 1.0)
+    _check_max_target(max_target)
     if append and overwrite:
         raise typer.BadParameter("give --append or --overwrite, not both", param_hint="--out")
     if out.exists() and not (append or overwrite):
@@ -325,7 +323,7 @@ def collect(
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config)
     try:
-        _target_limit(max_target, 1.0, 1.0, the_plant)  # within what the plant can do
+        _check_max_target(max_target, the_plant)  # within what the plant can do
     except typer.BadParameter:
         close(the_plant)
         raise
@@ -457,7 +455,7 @@ def learn(
 
     _check_options(plant, cycle_time, timeout, speed_limit, current_limit, no_limits)
     _check_band(band)
-    _target_limit(max_target, 1.0, 1.0)
+    _check_max_target(max_target)
     out_dir(out)
     kept = [name for name in ("controller.npz", "transitions.parquet") if (out / name).exists()]
     if kept:
@@ -472,7 +470,7 @@ def learn(
     results: list = []
     stopped: str | None = None
     try:
-        _target_limit(max_target, 1.0, 1.0, the_plant)  # within what the plant can do
+        _check_max_target(max_target, the_plant)  # within what the plant can do
         period = cycle_time or the_plant.cycle_time
         live = None if quiet else LiveView("learn", recipe.episode_cycles(period)
                                            * recipe.episodes_per_fit, period, every=5.0)
