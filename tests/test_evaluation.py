@@ -177,3 +177,18 @@ def test_bang_bang_is_no_slower_than_the_integrating_bound():
     bang = bang_bang_steps(tasks, model, 5.0)
     bound = bound_for_tasks(tasks, model, ACTIONS, 5.0)
     assert np.all(bang <= bound)
+
+
+def test_the_set_point_figure_draws_loads_whose_tasks_differ_in_length(tmp_path):
+    """A heavier load's tasks last longer (evaluate.task_cycles); each run keeps its own axis."""
+    from nfqdrive.evaluation.figures import plot_setpoints
+
+    def run(cycles: int) -> Rollout:
+        speed = np.linspace(0.0, 50.0, cycles)[None, :]
+        return Rollout(speed=speed, current=np.zeros_like(speed), u=speed / 100.0,
+                       target=np.full_like(speed, 50.0), initial_u=np.zeros(1),
+                       cycle_time=0.033)
+
+    path = plot_setpoints(tmp_path / "loads.png", {"free": run(100), "heavy": run(173)}, 5.0,
+                          "two loads")
+    assert path.exists() and path.stat().st_size > 0

@@ -75,11 +75,13 @@ def plot_setpoints(path: Path, runs: dict[str, Rollout], band: float, title: str
     """Paper figs. 7-8 (and 9): speed against a set-point sequence; U with the dU spikes."""
     plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    first = next(iter(runs.values()))
-    t = np.arange(first.speed.shape[1]) * first.cycle_time
-    _band(ax1, t, first.target[0], band, f"target +- {band:g} rad/s")
+    # runs may differ in length (a heavier load's tasks last longer): each keeps its own axis
+    longest = max(runs.values(), key=lambda run: run.speed.shape[1])
+    t = np.arange(longest.speed.shape[1]) * longest.cycle_time
+    _band(ax1, t, longest.target[0], band, f"target +- {band:g} rad/s")
     colors = ["tab:blue", "tab:red", "tab:orange", "tab:purple"]
     for color, (name, run) in zip(colors, runs.items(), strict=False):
+        t = np.arange(run.speed.shape[1]) * run.cycle_time
         ax1.plot(t, run.speed[0], color=color, label=name)
         ax2.step(t, run.u[0], where="post", color=color, label=f"U, {name}")
         ax2.vlines(t, 0, run.delta_u[0], color=color, alpha=0.5, lw=1)
