@@ -1,11 +1,13 @@
 """Tests for the `nfqdrive` command line as a whole."""
 
+import json
 import subprocess
 import sys
 
 from typer.testing import CliRunner
 
 from nfqdrive.cli import app
+from nfqdrive.data import read_log
 
 COMMANDS = ("curve", "motor", "pid", "robot", "reproduce", "collect", "learn", "train", "run",
             "sim-board", "export", "recipe")
@@ -69,6 +71,87 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
     result = runner.invoke(app, ["learn", "--plant", "sim", "--load-signal", "torque",
                                  "--out", str(tmp_path / "bad")])
     assert result.exit_code == 2 and "speed-change" in result.output
+
+
+def test_learn_on_a_simulated_preset_gives_the_controller_nfqdrive_motor_gives(tmp_path):
+    """`learn --plant sim --motor M --load L` learns what `nfqdrive motor` learns on M under L:
+    the same drive, band, budget and draws, so the same network to the last bit."""
+    import numpy as np
+
+    from nfqdrive.control.nfq_controller import NFQController
+    from nfqdrive.experiments.motor import MotorExperimentConfig, setup
+    from nfqdrive.learning import Recipe, learn
+    from nfqdrive.plants.dc_motor import DCMotor
+
+    overrides = {"episodes": 4, "relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}
+    config = tmp_path / "recipe.json"
+    config.write_text(json.dumps(overrides))
+    result = CliRunner().invoke(app, ["learn", "--plant", "sim", "--motor", "maxon-re25-gp26",
+                                      "--load", "nominal", "--seed", "2", "--out",
+                                      str(tmp_path / "run"), "--config", str(config),
+                                      "--quiet"])
+    assert result.exit_code == 0, result.output
+    learned = NFQController.load(tmp_path / "run" / "controller.npz")
+    s = setup(MotorExperimentConfig(recipe=Recipe().with_overrides(overrides),
+                                    motor="maxon-re25-gp26", loads=("nominal",), seed=2,
+                                    curve_seeds=0))
+    assert s.task.band != 5.0  # not the Tribot's: the drive's own band reached the CLI
+    expected = learn(DCMotor(s.params, load=list(s.loads)), s.task, s.recipe, seed=2).controller
+    assert learned.task.config == expected.task.config
+    for (w, b), (w0, b0) in zip(learned.q.layers, expected.q.layers, strict=True):
+        assert np.array_equal(w, w0) and np.array_equal(b, b0)
+    log = read_log(tmp_path / "run" / "transitions.parquet")
+    assert log.metadata["plant"]["motor"] == "maxon-re25-gp26"
+    assert log.metadata["plant"]["load"] == ["nominal"]
+
+
+def test_collect_train_run_on_a_simulated_preset(tmp_path):
+    """The user's path on a drive the package was not tuned on: the log, the controller and
+    the run all carry that drive's band and loads."""
+    from nfqdrive.control.nfq_controller import NFQController
+    from nfqdrive.experiments.motor import drive_band
+    from nfqdrive.plants.motors import load_motor
+
+    runner = CliRunner()
+    drive = ["--plant", "sim", "--motor", "pololu-37d-30", "--load", "nominal"]
+    log = tmp_path / "log.parquet"
+    result = runner.invoke(app, ["collect", *drive, "--fast", "--episodes", "3", "--cycles",
+                                 "100", "--out", str(log), "--quiet"])
+    assert result.exit_code == 0, result.output
+    band = drive_band(load_motor("pololu-37d-30").params)
+    header = read_log(log).metadata
+    assert header["band_rad_s"] == band and band < 5.0  # the Pololu's 33 rad/s reach / 24
+    assert header["plant"]["motor"] == "pololu-37d-30"
+    config = tmp_path / "recipe.json"
+    config.write_text('{"relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}')
+    result = runner.invoke(app, ["train", str(log), "--out", str(tmp_path / "c.npz"),
+                                 "--config", str(config), "--iterations", "2", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert NFQController.load(tmp_path / "c.npz").task.config.band == band
+    result = runner.invoke(app, ["run", str(tmp_path / "c.npz"), *drive, "--targets", "10,-10",
+                                 "--hold", "20", "--quiet", "--no-realtime"])
+    assert result.exit_code in (0, 3), result.output  # 3: a tiny controller, unhealthy
+    assert "optimality ratio" in result.output and "no model" not in result.output
+    result = runner.invoke(app, ["run", str(tmp_path / "c.npz"), *drive, "--targets", "80",
+                                 "--quiet", "--no-realtime"])
+    assert result.exit_code == 2 and "--targets" in result.output  # beyond the Pololu's reach
+
+
+def test_the_simulated_drive_is_checked_before_anything_runs(tmp_path):
+    runner = CliRunner()
+    for args, words in [(["--motor", "no-such-motor"], "unknown motor preset"),
+                        (["--motor", str(tmp_path / "missing.json")], "does not exist"),
+                        (["--motor", "maxon-re25-gp26", "--load", "floor"],
+                         "this drive's loads are ['free', 'nominal', 'heavy']"),
+                        (["--plant", "serial:/dev/null", "--motor", "maxon-re25-gp26"],
+                         "applies to --plant sim only"),
+                        (["--plant", "serial:/dev/null", "--load", "air"],
+                         "applies to --plant sim only")]:
+        out = tmp_path / "never"
+        result = runner.invoke(app, ["learn", *args, "--out", str(out), "--quiet"])
+        assert result.exit_code == 2, (args, result.output)
+        assert words in " ".join(result.output.split()), (args, result.output)
+        assert not out.exists()
 
 
 def test_learn_train_run_on_your_own_plant_class(tmp_path):

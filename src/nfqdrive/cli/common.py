@@ -35,9 +35,15 @@ DriverConfigOpt = Annotated[Path | None, typer.Option(
 MotorsOpt = Annotated[int | None, typer.Option(
     "--motors", min=1, max=16, help="Motors: for sim, how many to simulate (default 1); for "
     "serial, the number the board must report (default: whatever it reports).")]
-LoadOpt = Annotated[str, typer.Option(
-    "--load", help="Simulated load per motor, comma-separated, or one for all: air (wheel in "
-    "the air), floor (robot on the floor), heavy. Only for --plant sim.")]
+MotorOpt = Annotated[str | None, typer.Option(
+    "--motor", help="With --plant sim: the simulated drive, a preset (tribot-re35, "
+    "maxon-re25-gp26, pololu-37d-30, faulhaber-2342-24cr, magmotor-c40-flywheel; "
+    "docs/motors.md) or a motor file, as `nfqdrive motor --motor` takes (default: "
+    "tribot-re35).")]
+LoadOpt = Annotated[str | None, typer.Option(
+    "--load", help="Simulated load per motor, comma-separated, or one for all: the drive's "
+    "loads (the Tribot's: air, the wheel in the air; floor; heavy). Default: the drive's "
+    "first (air). Only for --plant sim.")]
 LoadSignalOpt = Annotated[str | None, typer.Option(
     "--load-signal", help="The state's first input: 'current' (the measured current, A: the "
     "paper) or 'speed-change' (the speed change since the last cycle, rad/s: it tells loads "
@@ -72,6 +78,8 @@ ConfigOpt = Annotated[Path | None, typer.Option(
 
 #: The simulator's cycle time when none is given, s (the paper's).
 SIM_CYCLE_TIME = 0.033
+#: The simulated drive when --motor is not given: the paper's.
+DEFAULT_MOTOR = "tribot-re35"
 #: Shortest ``--cycle-time``, s: the fixed-rate loop wakes up to ~0.1-1 ms late on a desktop
 #: OS and spins the last 0.5 ms before each deadline, so it cannot hold a shorter period.
 MIN_CYCLE_TIME = 1e-3
@@ -191,21 +199,46 @@ def check_limits(speed_limit: float | None, current_limit: float | None,
                                      param_hint=option)
 
 
-def loads(spec: str, n: int) -> list[str]:
-    """``--load``: one load name for all motors, or one per motor."""
-    from nfqdrive.plants.dc_motor import LOADS
+def loads(spec: str | None, n: int, params: Any = None) -> list[str]:
+    """``--load``: one load name for all motors, or one per motor, among the loads of the drive
+    ``params`` (a ``MotorParams``; default the Tribot's); none given: the drive's first."""
+    from nfqdrive.plants.dc_motor import MotorParams
 
-    names = [s.strip() for s in spec.split(",") if s.strip()]
+    known = (params if params is not None else MotorParams()).load_names
+    names = [s.strip() for s in (spec or "").split(",") if s.strip()] or [known[0]]
     if len(names) == 1:
         names = names * n
     if len(names) != n:
         raise typer.BadParameter(f"give one load or {n} (one per motor), got {len(names)}",
                                  param_hint="--load")
     for name in names:
-        if name not in LOADS:
-            raise typer.BadParameter(f"unknown load {name!r}; choose from {sorted(LOADS)}",
-                                     param_hint="--load")
+        if name not in known:
+            raise typer.BadParameter(f"unknown load {name!r}; this drive's loads are "
+                                     f"{list(known)}", param_hint="--load")
     return names
+
+
+def sim_motor(motor: str | None, cycle_time: float | None) -> Any:
+    """The ``MotorParams`` of ``--motor`` (a preset or a motor file; default the Tribot's),
+    at ``--cycle-time`` s if given."""
+    import dataclasses
+
+    from nfqdrive.plants.motors import load_motor
+
+    try:
+        params = load_motor(motor or DEFAULT_MOTOR).params
+    except (OSError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--motor") from None
+    return params if cycle_time is None else dataclasses.replace(params, cycle_time=cycle_time)
+
+
+def sim_band(plant: Any) -> float:
+    """The default band of a simulated drive, rad/s: the one `nfqdrive motor` uses for it
+    (its free reachable speed / 24, at least 8 x its speed noise; 5 rad/s on the Tribot), so
+    that `learn` and `collect` on the simulator give what `nfqdrive motor` gives."""
+    from nfqdrive.experiments.motor import drive_band
+
+    return drive_band(plant.params)
 
 
 def user_plant(spec: str) -> tuple[Any, dict[str, Any]]:
@@ -251,11 +284,18 @@ def user_plant(spec: str) -> tuple[Any, dict[str, Any]]:
     return plant, {"class": f"{module_name}:{class_name}", "args": args, "n_motors": n}
 
 
-def open_plant(spec: str, *, motors: int | None, load: str, cycle_time: float | None,
-               timeout: float | None, driver_config: Path | None = None
-               ) -> tuple[Any, dict[str, Any]]:
-    """The plant named by ``--plant`` and a JSON-able description of it."""
+def open_plant(spec: str, *, motors: int | None, load: str | None, cycle_time: float | None,
+               timeout: float | None, driver_config: Path | None = None,
+               motor: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The plant named by ``--plant`` and a JSON-able description of it (``motor`` and
+    ``load``: the simulated drive and its loads, for ``sim`` only)."""
     from nfqdrive.plants.driver_specs import is_driver_spec
+
+    if spec != "sim":
+        for given, option in ((motor, "--motor"), (load, "--load")):
+            if given is not None:
+                raise typer.BadParameter("applies to --plant sim only (a real plant has the "
+                                         "motor and load it has)", param_hint=option)
 
     if driver_config is not None and not is_driver_spec(spec):
         raise typer.BadParameter("applies to roboclaw: and dynamixel: plants only",
@@ -270,13 +310,14 @@ def open_plant(spec: str, *, motors: int | None, load: str, cycle_time: float | 
         except (ImportError, ValueError, DriverError) as exc:
             raise fail(str(exc)) from None
     if spec == "sim":
-        from nfqdrive.plants.dc_motor import DCMotor, MotorParams
+        from nfqdrive.plants.dc_motor import DCMotor
 
         n = motors or 1
-        names = loads(load, n)
-        plant = DCMotor(MotorParams(cycle_time=cycle_time or SIM_CYCLE_TIME), n_motors=n,
-                        load=names)
-        return plant, {"class": "DCMotor", "load": names, "n_motors": n}
+        params = sim_motor(motor, cycle_time)
+        names = loads(load, n, params)
+        plant = DCMotor(params, n_motors=n, load=names)
+        return plant, {"class": "DCMotor", "motor": motor or DEFAULT_MOTOR, "load": names,
+                       "n_motors": n}
     if spec.startswith("serial:"):
         from nfqdrive.plants.serial_plant import SerialPlant, SerialPlantError
 
@@ -634,13 +675,14 @@ def out_dir(path: Path, option: str = "--out") -> Path:
     return path
 
 
-def pick_load_signal(option: str | None, load: str) -> str:
+def pick_load_signal(option: str | None, load: str | None) -> str:
     """The task's ``load_signal`` from ``--load-signal`` (default: by the loads ``--load``
     names), or a BadParameter."""
     from nfqdrive.control.task import LOAD_SIGNALS
 
     if option is None:
-        return "speed_change" if len(set(load.split(","))) > 1 else "current"
+        names = {name.strip() for name in (load or "").split(",") if name.strip()}
+        return "speed_change" if len(names) > 1 else "current"
     signal = option.replace("-", "_")
     if signal not in LOAD_SIGNALS:
         choices = " or ".join(repr(name.replace("_", "-")) for name in LOAD_SIGNALS)

@@ -22,6 +22,7 @@ from nfqdrive.cli.common import (
     LiveView,
     LoadOpt,
     LoadSignalOpt,
+    MotorOpt,
     MotorsOpt,
     NoLimitsOpt,
     PlantOpt,
@@ -47,6 +48,7 @@ from nfqdrive.cli.common import (
     parse_levels,
     pick_load_signal,
     recipe_from,
+    sim_band,
     stop_at_failed_round,
 )
 
@@ -55,8 +57,9 @@ MaxTargetOpt = Annotated[float | None, typer.Option(
     "recipe's share of the reachable speed the identification measures).")]
 BandOpt = Annotated[float | None, typer.Option(
     "--band", help="The task's tolerance, rad/s (default: the identified reachable speed / "
-    "24, at least 8 x the identified speed noise: the paper's 5 rad/s on the Tribot's free "
-    "wheel).")]
+    "24, at least 8 x the identified speed noise; on --plant sim the drive's free reachable "
+    "speed and noise instead, as `nfqdrive motor` judges every load of it: the paper's 5 "
+    "rad/s on the Tribot).")]
 
 
 def register(app: typer.Typer) -> None:
@@ -249,7 +252,8 @@ def collect(
     max_target: MaxTargetOpt = None,
     band: BandOpt = None,
     motors: MotorsOpt = None,
-    load: LoadOpt = "air",
+    motor: MotorOpt = None,
+    load: LoadOpt = None,
     load_signal: LoadSignalOpt = None,
     seed: SeedOpt = 0,
     cycle_time: CycleOpt = None,
@@ -321,12 +325,17 @@ def collect(
                                  f"{controller.task.config.load_signal!r}; it cannot act on "
                                  f"{signal!r}", param_hint="--load-signal")
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
-                                      timeout=timeout, driver_config=driver_config)
+                                      timeout=timeout, driver_config=driver_config,
+                                      motor=motor)
     try:
         _check_max_target(max_target, the_plant)  # within what the plant can do
     except typer.BadParameter:
         close(the_plant)
         raise
+    if band is None and plant == "sim" and policy in DRIVERS:
+        band = sim_band(the_plant)  # the simulated drive's, as `nfqdrive motor` and `learn`
+        controller = _controller(policy, SpeedTaskConfig(band=band, load_signal=signal),
+                                 epsilon, streams.exploration)
     results: list = []
     period = cycle_time or the_plant.cycle_time
     live = None if quiet else LiveView("collect", episodes * cycles, period)
@@ -425,7 +434,8 @@ def learn(
     band: BandOpt = None,
     config: ConfigOpt = None,
     motors: MotorsOpt = None,
-    load: LoadOpt = "air",
+    motor: MotorOpt = None,
+    load: LoadOpt = None,
     load_signal: LoadSignalOpt = None,
     cycle_time: CycleOpt = None,
     timeout: TimeoutOpt = None,
@@ -466,11 +476,14 @@ def learn(
     signal = pick_load_signal(load_signal, load)
     task = None if band is None else SpeedTaskConfig(band=band, load_signal=signal)
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
-                                      timeout=timeout, driver_config=driver_config)
+                                      timeout=timeout, driver_config=driver_config,
+                                      motor=motor)
     results: list = []
     stopped: str | None = None
     try:
         _check_max_target(max_target, the_plant)  # within what the plant can do
+        if task is None and plant == "sim":  # the simulated drive's band, as `nfqdrive motor`
+            task = SpeedTaskConfig(band=sim_band(the_plant), load_signal=signal)
         period = cycle_time or the_plant.cycle_time
         live = None if quiet else LiveView("learn", recipe.episode_cycles(period)
                                            * recipe.episodes_per_fit, period, every=5.0)
@@ -624,7 +637,8 @@ def run(
                                                "(default: the targets once; more repeats "
                                                "them).")] = None,
     motors: MotorsOpt = None,
-    load: LoadOpt = "air",
+    motor: MotorOpt = None,
+    load: LoadOpt = None,
     seed: SeedOpt = 0,
     cycle_time: CycleOpt = None,
     timeout: TimeoutOpt = None,
@@ -656,7 +670,8 @@ def run(
     except (OSError, ValueError) as exc:
         raise fail(str(exc)) from None
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
-                                      timeout=timeout, driver_config=driver_config)
+                                      timeout=timeout, driver_config=driver_config,
+                                      motor=motor)
     try:
         models = _models(the_plant)
         check_speeds(levels, the_plant, models, "--targets")

@@ -96,11 +96,7 @@ def setup(config: MotorExperimentConfig) -> Setup:
     for name in (*config.loads, *(config.eval_loads or ())):
         resolve_load(name, params)  # an unknown load fails here, naming the drive's loads
     loads = tuple(params.load(name) for name in config.loads)
-    if config.band is None:
-        reach = SteadyStateMap(DCMotor(params).drive_models()[0]).reachable_speed
-        band = default_band(reach, params.speed_noise)
-    else:
-        band = config.band
+    band = drive_band(params) if config.band is None else config.band
     names = config.eval_loads if config.eval_loads is not None else params.load_names
     evaluated = tuple(params.load(name) for name in names)
     recipe, signal = config.recipe, "current"
@@ -110,6 +106,14 @@ def setup(config: MotorExperimentConfig) -> Setup:
                        round(config.recipe.episodes * config.pooled_budget / len(loads)))
         recipe = dataclasses.replace(recipe, episodes=episodes)
     return Setup(params, SpeedTaskConfig(band=band, load_signal=signal), loads, evaluated, recipe)
+
+
+def drive_band(params: MotorParams) -> float:
+    """A simulated drive's default band, rad/s: :func:`default_band` of its free reachable
+    speed and its speed noise (the paper's 5 rad/s on the Tribot), whatever load it learns
+    on, so every load of one drive is judged against one band."""
+    reach = SteadyStateMap(DCMotor(params).drive_models()[0]).reachable_speed
+    return default_band(reach, params.speed_noise)
 
 
 def held_out_load(loads: tuple[LoadCondition, ...]) -> LoadCondition:
