@@ -105,6 +105,35 @@ def test_learn_on_a_simulated_preset_gives_the_controller_nfqdrive_motor_gives(t
     assert log.metadata["plant"]["load"] == ["nominal"]
 
 
+def test_pooled_learn_on_the_simulator_gives_nfqdrive_motors_controller_at_its_budget(tmp_path):
+    """`nfqdrive motor --load air,floor,heavy` spreads 1.5x the single-load budget over the
+    loads; `learn` with one motor per load and that many episodes learns the same network."""
+    import numpy as np
+
+    from nfqdrive.control.nfq_controller import NFQController
+    from nfqdrive.experiments.motor import MotorExperimentConfig, setup
+    from nfqdrive.learning import Recipe, learn
+    from nfqdrive.plants.dc_motor import DCMotor
+
+    tiny = {"relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}
+    s = setup(MotorExperimentConfig(recipe=Recipe().with_overrides({**tiny, "episodes": 6}),
+                                    loads=("air", "floor", "heavy"), seed=1, curve_seeds=0))
+    assert s.recipe.episodes == 3  # 6 x 1.5 / 3
+    config = tmp_path / "recipe.json"
+    config.write_text(json.dumps({**tiny, "episodes": s.recipe.episodes}))
+    result = CliRunner().invoke(app, ["learn", "--plant", "sim", "--motors", "3", "--load",
+                                      "air,floor,heavy", "--seed", "1", "--out",
+                                      str(tmp_path / "run"), "--config", str(config),
+                                      "--quiet"])
+    assert result.exit_code == 0, result.output
+    learned = NFQController.load(tmp_path / "run" / "controller.npz")
+    expected = learn(DCMotor(s.params, n_motors=3, load=list(s.loads)), s.task, s.recipe,
+                     seed=1).controller
+    assert learned.task.config == expected.task.config
+    for (w, b), (w0, b0) in zip(learned.q.layers, expected.q.layers, strict=True):
+        assert np.array_equal(w, w0) and np.array_equal(b, b0)
+
+
 def test_collect_train_run_on_a_simulated_preset(tmp_path):
     """The user's path on a drive the package was not tuned on: the log, the controller and
     the run all carry that drive's band and loads."""
