@@ -393,7 +393,8 @@ def collect(
                                      "identification_cycles": first})
                 lengths = episode_lengths(episodes * cycles, cycles, first)
                 targets = episode_targets(streams.targets, len(lengths), the_plant.n_motors,
-                                          limits, recipe.low_target_share)
+                                          limits, recipe.low_target_share,
+                                          recipe.reversal_share)
                 _, made = collect_episodes(
                     the_plant, controller, task, targets, lengths, seed=None,
                     start=ident.trajectory.end, collector=collector,
