@@ -398,7 +398,32 @@ def last_command(trace: Path) -> str:
     return trace.read_text().splitlines()[-1].split(" ", 1)[1]
 
 
-def test_collect_train_run_end_to_end_over_the_serial_sim_board(cli, tmp_path: Path):
+def test_a_sim_board_of_another_drive_gives_the_host_its_model(cli, tmp_path: Path):
+    """`sim-board --motor`: the serial path on a drive the package ships as a preset, scored
+    against that drive's bound."""
+    from nfqdrive.control.nfq_controller import NFQController, untrained_q
+    from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
+
+    task = SpeedTask(SpeedTaskConfig(band=2.4))
+    path = tmp_path / "c.npz"
+    NFQController(untrained_q(task, seed=0), task).save(path)
+    proc, device = start_board("--motor", "pololu-37d-30", "--load", "nominal")
+    try:
+        result = cli("run", path, "--plant", f"serial:{device}", "--targets", "10", "--hold",
+                     20, "--timeout", 0.5, "--no-realtime", "--quiet")
+        assert result.exit_code in (0, 3), result.output  # 3: an untrained controller
+        assert "optimality ratio" in result.output and "no model" not in result.output
+        result = cli("run", path, "--plant", f"serial:{device}", "--targets", "80",
+                     "--timeout", 0.5, "--no-realtime", "--quiet")
+        assert result.exit_code == 2 and "--targets" in result.output  # beyond its 33 rad/s
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    result = cli("sim-board", "--motor", "maxon-re25-gp26", "--load", "floor")
+    assert result.exit_code == 2 and "this drive's loads" in " ".join(result.output.split())
+
+
+
     from nfqdrive.data import read_log
     from nfqdrive.learning.collection import episode_lengths
 

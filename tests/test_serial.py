@@ -216,6 +216,26 @@ def test_board_watchdog_zeroes_outputs_and_reports_it():
 
 
 # ----------------------------------------------------------------------------- client
+def test_a_board_simulating_another_drive_names_it_and_the_host_has_its_model():
+    from nfqdrive.plants.motors import load_motor
+
+    pololu = load_motor("pololu-37d-30").params
+    with BoardThread(SimBoard(load="nominal", seed=1, params=pololu,
+                              motor="pololu-37d-30")) as bt:
+        plant = SerialPlant(bt.path, timeout=T)
+        assert plant.board.name == "nfqdrive-sim-board loads=nominal motor=pololu-37d-30"
+        assert plant.drive_models() == DCMotor(pololu, load="nominal").drive_models()
+        got, want = plant.step([0.5]), DCMotor(pololu, load="nominal")
+        want.reset(seed=1)
+        np.testing.assert_allclose(got.speed, want.step([0.5]).speed, atol=6e-4)
+        plant.close()
+    # a drive the host could only guess at: no loads named, so no (wrong) Tribot model
+    with BoardThread(SimBoard(load="nominal", seed=1, params=pololu)) as bt:
+        plant = SerialPlant(bt.path, timeout=T)
+        assert plant.board.name == "nfqdrive-sim-board" and plant.drive_models() is None
+        plant.close()
+
+
 def test_serial_plant_round_trip_matches_the_simulator():
     with BoardThread(SimBoard(n_motors=2, load=["air", "floor"], seed=5)) as bt:
         plant = SerialPlant(bt.path, timeout=T)

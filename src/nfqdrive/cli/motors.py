@@ -49,6 +49,7 @@ from nfqdrive.cli.common import (
     pick_load_signal,
     recipe_from,
     sim_band,
+    sim_motor,
     stop_at_failed_round,
 )
 
@@ -75,8 +76,12 @@ def register(app: typer.Typer) -> None:
 def sim_board(
     motors: Annotated[int, typer.Option("--motors", min=1, max=16,
                                         help="Motor channels.")] = 1,
-    load: Annotated[str, typer.Option("--load", help="Load per motor (comma-separated) or one "
-                                      "for all: air, floor, heavy.")] = "air",
+    motor: Annotated[str | None, typer.Option(
+        "--motor", help="The simulated drive: a preset (docs/motors.md) or a motor file "
+        "(default: tribot-re35). HELLO names it, so the host has its model.")] = None,
+    load: Annotated[str | None, typer.Option(
+        "--load", help="Load per motor (comma-separated) or one for all, of the drive's loads "
+        "(the Tribot's: air, floor, heavy; default: the drive's first).")] = None,
     seed: SeedOpt = 0,
     latency: Annotated[int, typer.Option("--latency", min=0, max=100, help="Cycles between a "
                                          "SET and the reading that reflects it (1 = like a "
@@ -130,7 +135,8 @@ def sim_board(
     if protocol not in ("nfq1", "roboclaw", "dynamixel"):
         raise typer.BadParameter(f"unknown protocol {protocol!r}; choose nfq1, roboclaw or "
                                  "dynamixel", param_hint="--protocol")
-    names = loads(load, motors)
+    params = sim_motor(motor, None)
+    names = loads(load, motors, params)
     if trace is not None and not trace.parent.exists():
         raise typer.BadParameter(f"directory {trace.parent} does not exist",
                                  param_hint="--trace")
@@ -145,14 +151,15 @@ def sim_board(
     try:
         if protocol == "nfq1":
             sets = serve(motors, names, seed, latency_cycles=latency, watchdog=watchdog,
-                         cycle_time=cycle_time, faults=faults, trace=trace_file, legacy=legacy)
+                         cycle_time=cycle_time, params=params, motor=motor, faults=faults,
+                         trace=trace_file, legacy=legacy)
         else:
             from nfqdrive.plants import emulators
 
             vendor = emulators.serve_roboclaw if protocol == "roboclaw" \
                 else emulators.serve_dynamixel
             sets = vendor(motors, names, seed, latency_cycles=latency, cycle_time=cycle_time,
-                          trace=trace_file)
+                          params=params, trace=trace_file)
     finally:
         if trace_file is not None:
             trace_file.close()

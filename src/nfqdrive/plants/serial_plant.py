@@ -588,9 +588,15 @@ class SerialPlant:
         if loads is None:
             return None
         from nfqdrive.plants.dc_motor import DCMotor, MotorParams
+        from nfqdrive.plants.motors import load_motor
 
-        params = MotorParams(cycle_time=self.board.cycle_time)
-        return DCMotor(params, n_motors=self.n_motors, load=loads).drive_models()
+        motor = simulated_motor(self.board)
+        try:
+            params = MotorParams() if motor is None else load_motor(motor).params
+            return DCMotor(params.replace(cycle_time=self.board.cycle_time),
+                           n_motors=self.n_motors, load=loads).drive_models()
+        except ValueError:  # a motor file this host does not have, or loads it does not hold
+            return None
 
     # --------------------------------------------------------------- extras
     @property
@@ -874,6 +880,15 @@ class SerialPlant:
             raise HandshakeError(f"{self.port}: board reports {info.channels} channels")
         self.counters.replies += 1
         return info
+
+
+def simulated_motor(board: BoardInfo) -> str | None:
+    """The drive nfqdrive's simulated board names in HELLO (``motor=pololu-37d-30``: a
+    preset or a motor file), else None (the Tribot's, or not a simulator)."""
+    words = board.name.split()
+    if not words or words[0] != "nfqdrive-sim-board":
+        return None
+    return next((w[len("motor="):] for w in words[1:] if w.startswith("motor=")), None)
 
 
 def simulated_loads(board: BoardInfo) -> list[str] | None:

@@ -133,11 +133,17 @@ class SimBoard:
             READ answers that first reading until the first SET.
         params: Drive parameters (default: the Tribot's); ``cycle_time`` is the simulated
             time one SET advances.
+        motor: The preset name or motor file ``params`` came from
+            (:func:`nfqdrive.plants.motors.load_motor`), named in HELLO so the host can
+            load the same model; None: ``params`` are the Tribot's, or a drive the host cannot
+            rebuild (then HELLO names no loads and the host has no model).
         latency_cycles: Cycles between a SET and the reading that reflects it (0: lock-step
             plant semantics; 1: like a real board replying with the last finished cycle).
         watchdog: Zero the outputs after this long without a valid SET, s (0: never).
-        name: Board name reported by HELLO; the default names the simulator and its loads
-            (``nfqdrive-sim-board loads=air+floor``), which gives the host the drives' model.
+        name: Board name reported by HELLO; the default names the simulator, its loads and
+            any drive but the Tribot (``nfqdrive-sim-board loads=air+floor``,
+            ``nfqdrive-sim-board loads=nominal motor=pololu-37d-30``), which gives the host
+            the drives' model.
         faults: Deliberate misbehaviour for tests.
         trace: Text stream that receives one line per command applied (``SET``, ``STOP``,
             ``WATCHDOG``) with the outputs, flushed at once (to see what the motor got).
@@ -153,6 +159,7 @@ class SimBoard:
         seed: int | None = None,
         *,
         params: MotorParams | None = None,
+        motor: str | None = None,
         latency_cycles: int = 0,
         watchdog: float = 0.1,
         name: str = SIM_BOARD_NAME,
@@ -172,8 +179,14 @@ class SimBoard:
         self.n_motors = n_motors
         self.watchdog = float(watchdog)
         if name == SIM_BOARD_NAME:
-            # a simulator may say what it simulates: the host then has the plant's model
-            name += " loads=" + "+".join(ld.name for ld in self.motor.loads)
+            # a simulator may say what it simulates: the host then has the plant's model,
+            # unless it could only guess it (a drive neither the Tribot nor named as one word)
+            tribot = p.replace(latency_cycles=0) == MotorParams(cycle_time=p.cycle_time)
+            named = motor is not None and not any(c in motor for c in " \t,*$")
+            if named or (motor is None and tribot):
+                name += " loads=" + "+".join(ld.name for ld in self.motor.loads)
+            if named and not tribot:
+                name += f" motor={motor}"
         self.name = name.replace(",", " ").replace("*", " ").replace("$", " ")
         self.faults = faults if faults is not None else BoardFaults()
         self.trace = trace
@@ -403,6 +416,8 @@ def serve(
     latency_cycles: int = 0,
     watchdog: float = 0.1,
     cycle_time: float = 0.033,
+    params: MotorParams | None = None,
+    motor: str | None = None,
     faults: BoardFaults | None = None,
     trace: IO[str] | None = None,
     out: TextIO | None = None,
@@ -412,8 +427,9 @@ def serve(
     ``out`` (stdout), then serve. Returns the number of SETs served. ``legacy``: behave like a
     board from before READ, the HELLO limits and the session check."""
     out = out if out is not None else sys.stdout
-    board = SimBoard(n_motors, load, seed, params=MotorParams(cycle_time=cycle_time),
-                     latency_cycles=latency_cycles, watchdog=watchdog, faults=faults,
+    board = SimBoard(n_motors, load, seed,
+                     params=(params or MotorParams()).replace(cycle_time=cycle_time),
+                     motor=motor, latency_cycles=latency_cycles, watchdog=watchdog, faults=faults,
                      trace=trace, legacy=legacy)
     master, slave, path = open_pty()
     stop = threading.Event()

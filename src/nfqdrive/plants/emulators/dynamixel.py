@@ -374,6 +374,7 @@ def serve_dynamixel(
     ids: Sequence[int] | None = None,
     latency_cycles: int = 0,
     cycle_time: float = 0.033,
+    params: MotorParams | None = None,
     config: DynamixelConfig | None = None,
     faults: EmulatorFaults | None = None,
     trace: TextIO | None = None,
@@ -384,7 +385,8 @@ def serve_dynamixel(
     Returns the number of Goal PWM instructions served."""
     engine = DynamixelEmulator(
         ids if ids is not None else tuple(range(1, n_motors + 1)), load, seed,
-        params=MotorParams(cycle_time=cycle_time), latency_cycles=latency_cycles,
+        params=(params or MotorParams()).replace(cycle_time=cycle_time),
+        latency_cycles=latency_cycles,
         config=config, faults=faults, trace=trace)
     serve_emulator(engine, out)
     return engine.pwm_steps

@@ -253,6 +253,7 @@ def serve_roboclaw(
     addresses: Sequence[int] | None = None,
     latency_cycles: int = 0,
     cycle_time: float = 0.033,
+    params: MotorParams | None = None,
     config: RoboClawConfig | None = None,
     faults: EmulatorFaults | None = None,
     trace: TextIO | None = None,
@@ -263,7 +264,8 @@ def serve_roboclaw(
     ``n_motors`` needs (0x80, 0x81, ...). Returns the number of duty commands served."""
     engine = RoboClawEmulator(
         addresses if addresses is not None else addresses_for(n_motors), load, seed,
-        params=MotorParams(cycle_time=cycle_time), latency_cycles=latency_cycles,
+        params=(params or MotorParams()).replace(cycle_time=cycle_time),
+        latency_cycles=latency_cycles,
         config=config, faults=faults, trace=trace)
     serve_emulator(engine, out)
     return engine.duty_commands
