@@ -285,8 +285,9 @@ def collect(
     what it measured, e.g. the band it suggests, which `train` uses) and counts in the budget
     of --episodes x --cycles cycles, as in `nfqdrive learn`; then one random target per
     episode and motor (the first episode completes the identification's). The log's costs are
-    charged with --band (default: the paper's 5 rad/s); `train` re-costs every row under its
-    own band. Targets and exploration are drawn as `nfqdrive learn` draws them (same seed,
+    charged with --band (default: on --plant sim the drive's band, as `nfqdrive motor` and
+    `learn` use; elsewhere the band the identification suggests when steering, else the
+    paper's 5 rad/s); `train` re-costs every row under its own band. Targets and exploration are drawn as `nfqdrive learn` draws them (same seed,
     same draws). The log is readable at any moment; a crash, SIGKILL or Ctrl-C loses at most
     the last second. Units: speeds rad/s (wheel), current A, u normalised to [-1, 1]."""
     from nfqdrive import episodes as engine
