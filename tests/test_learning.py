@@ -147,24 +147,6 @@ def test_offline_training_relabels_each_motor_within_its_own_range():
     assert log_task({"target_limit_rad_s": 80.0}, rows).row_limits(np.array([0, 5])) == 80.0
 
 
-def test_reversal_targets_cross_zero_far_and_leave_the_other_draws_alone():
-    limit = np.array([100.0, 50.0])
-    always = episode_targets(np.random.default_rng(3), 200, 2, limit, 0.2, reversal_share=1.0)
-    assert (np.sign(always[1:]) == -np.sign(always[:-1])).all()
-    assert (np.abs(always[1:]) >= 0.5 * limit).all() and (np.abs(always) <= limit).all()
-    some = episode_targets(np.random.default_rng(3), 400, 2, limit, 0.2, reversal_share=0.3)
-    crossed = np.sign(some[1:]) != np.sign(some[:-1])
-    assert 0.55 < crossed.mean() < 0.8  # uniform targets cross half the time; 0.3 more of the rest
-    rng = np.random.default_rng(3)  # none: the draws of a recipe without reversals
-    plain = np.empty((50, 2))
-    for e in range(50):
-        plain[e] = rng.uniform(-limit, limit, 2)
-        plain[e, rng.random(2) < 0.2] *= 0.2
-    assert np.array_equal(episode_targets(np.random.default_rng(3), 50, 2, limit, 0.2), plain)
-    with pytest.raises(ValueError, match="reversal_share"):
-        Recipe(reversal_share=1.5)
-
-
 def test_low_targets_lie_within_a_fifth_of_the_range():
     targets = episode_targets(np.random.default_rng(0), 400, 2, 100.0, low_share=1.0)
     assert np.abs(targets).max() <= 20.0

@@ -287,9 +287,10 @@ def collect(
     episode and motor (the first episode completes the identification's). The log's costs are
     charged with --band (default: on --plant sim the drive's band, as `nfqdrive motor` and
     `learn` use; elsewhere the band the identification suggests when steering, else the
-    paper's 5 rad/s); `train` re-costs every row under its own band. Targets and exploration are drawn as `nfqdrive learn` draws them (same seed,
-    same draws). The log is readable at any moment; a crash, SIGKILL or Ctrl-C loses at most
-    the last second. Units: speeds rad/s (wheel), current A, u normalised to [-1, 1]."""
+    paper's 5 rad/s); `train` re-costs every row under its own band. Targets and exploration
+    are drawn as `nfqdrive learn` draws them (same seed, same draws). The log is readable at
+    any moment; a crash, SIGKILL or Ctrl-C loses at most the last second. Units: speeds
+    rad/s (wheel), current A, u normalised to [-1, 1]."""
     from nfqdrive import episodes as engine
     from nfqdrive.control.drivers import SteeringDriver
     from nfqdrive.control.task import SpeedTaskConfig
@@ -401,8 +402,7 @@ def collect(
                                      "identification_cycles": first})
                 lengths = episode_lengths(episodes * cycles, cycles, first)
                 targets = episode_targets(streams.targets, len(lengths), the_plant.n_motors,
-                                          limits, recipe.low_target_share,
-                                          recipe.reversal_share)
+                                          limits, recipe.low_target_share)
                 _, made = collect_episodes(
                     the_plant, controller, task, targets, lengths, seed=None,
                     start=ident.trajectory.end, collector=collector,

@@ -82,14 +82,11 @@ class Streams:
 
 
 def episode_targets(rng: np.random.Generator, episodes: int, n_motors: int,
-                    limit: float | np.ndarray, low_share: float = 0.0,
-                    reversal_share: float = 0.0) -> np.ndarray:
+                    limit: float | np.ndarray, low_share: float = 0.0) -> np.ndarray:
     """One random target per episode and motor, rad/s, (episodes, n_motors): uniform within
     +- ``limit`` (one for all motors, or one per motor), a share ``low_share`` of them within
-    +- 20 % of it instead, and after the first episode a share ``reversal_share`` on the other
-    side of zero from the episode before, at 50-100 % of the limit (a large reversal). Drawn
-    episode by episode, so the first episodes' targets do not depend on how many follow; with
-    ``reversal_share`` 0 nothing more is drawn."""
+    +- 20 % of it instead. Drawn episode by episode, so the first episodes' targets do not
+    depend on how many follow."""
     limit = np.asarray(limit, dtype=float)
     if limit.shape not in ((), (n_motors,)) or not (np.isfinite(limit).all()
                                                     and (limit > 0).all()):
@@ -99,10 +96,6 @@ def episode_targets(rng: np.random.Generator, episodes: int, n_motors: int,
     for e in range(episodes):
         targets[e] = rng.uniform(-limit, limit, n_motors)
         targets[e, rng.random(n_motors) < low_share] *= LOW_TARGET_RANGE
-        if reversal_share > 0 and e > 0:
-            flip = (rng.random(n_motors) < reversal_share) & (targets[e - 1] != 0)
-            far = -np.sign(targets[e - 1]) * rng.uniform(0.5, 1.0, n_motors) * limit
-            targets[e, flip] = far[flip]
     return targets
 
 

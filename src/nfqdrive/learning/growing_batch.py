@@ -109,8 +109,7 @@ class GrowingBatch:
         """Training targets of each motor lie within +- this, rad/s (n_motors,)."""
         self.targets = collection.episode_targets(streams.targets, len(self.lengths),
                                                   plant.n_motors, self.limits,
-                                                  recipe.low_target_share,
-                                                  recipe.reversal_share)
+                                                  recipe.low_target_share)
         self.q0 = start_network(self.task, recipe, streams.network_seed,
                                 ident.input_magnitudes(self.task))
         self.controller = NFQController(self.q0, self.task, epsilon=recipe.epsilon,

@@ -61,11 +61,6 @@ class Recipe:
     low_target_share: float = 0.2
     """Share of episode targets drawn within +-20 % of the training range instead of over all
     of it: more data at low speed, where a free wheel's diodes cannot brake."""
-    reversal_share: float = 0.0
-    """Share of the episodes after the first whose target lies on the other side of zero
-    from the episode before's, at 50-100 % of the training range: large reversals, which a
-    slow drive takes longer than the discount's horizon over and uniform targets seldom
-    give. 0: every target as above."""
     relabel_targets: int = 9
     """Extra copies of every recorded transition with other targets (E = target - w recomputed,
     cost recomputed): the target does not change the motor's dynamics. 0 = the paper."""
@@ -111,7 +106,6 @@ class Recipe:
             raise ValueError(f"Recipe.relabel_targets must be an int >= 0, got "
                              f"{self.relabel_targets!r}")
         for name, low, high in (("epsilon", 0.0, 1.0), ("low_target_share", 0.0, 1.0),
-                                ("reversal_share", 0.0, 1.0),
                                 ("relabel_near_fraction", 0.0, 1.0)):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and low <= value <= high):
