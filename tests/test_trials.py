@@ -66,6 +66,19 @@ def test_a_sweep_writes_one_row_per_trial_records_a_failure_and_resumes(tmp_path
     assert figures(again) == figures(rows)
 
 
+def test_a_sweep_keeps_the_rows_another_sweep_writes_into_its_folder_meanwhile(tmp_path):
+    """Two sweeps into one folder at once: each finished trial merges into the table on disk."""
+    other = run_trials([Trial("motor", MOTOR, 5, TINY)], tmp_path / "elsewhere")[0]
+
+    def meanwhile(row, done, total):  # another sweep finishes its trial here
+        if done == 1:
+            write_results(tmp_path, [*read_results(tmp_path), other])
+
+    run_trials([Trial("motor", MOTOR, 0, TINY), Trial("motor", MOTOR, 1, TINY)], tmp_path,
+               progress=meanwhile)
+    assert sorted(r["seed"] for r in read_results(tmp_path)) == [0, 1, 5]
+
+
 def test_a_trial_finished_under_other_defaults_runs_again_and_keeps_the_old_row(tmp_path):
     old = run_trials([Trial("motor", MOTOR, 0, TINY, defaults="before")], tmp_path)
     seen = []

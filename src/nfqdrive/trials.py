@@ -11,7 +11,8 @@ next time; a finished one never is -- unless the defaults its settings override 
 since (a trial carries their :func:`fingerprint`; the old row stays in the table). Each row also
 records the :func:`code_version` that measured it: a finished row measured by other code is
 kept and reported (:func:`stale`), or measured again with ``rerun_stale`` (the row it replaces
-goes to ``superseded.parquet``).
+goes to ``superseded.parquet``). Sweeps may share a folder, at once too: each merges its rows
+into the table on disk under the folder's lock file, so none is lost.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ import json
 import os
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cache
 from multiprocessing import get_context
@@ -35,6 +37,8 @@ from typing import Any
 RESULTS = "results.parquet"
 #: Where rows replaced by a rerun under other code are kept, in the output directory.
 SUPERSEDED = "superseded.parquet"
+#: The lock file a sweep holds while it rewrites its folder's tables (two sweeps may share one).
+LOCK = ".lock"
 BACKENDS = ("local", "ray")
 
 
@@ -249,12 +253,14 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
 
     def finished(row: dict[str, Any]) -> None:
         nonlocal done
-        if row["key"] in again:  # the replaced measurement is kept, not lost
-            superseded = read_results(out_dir, SUPERSEDED) + [rows[row["key"]]]
-            write_results(out_dir, superseded, SUPERSEDED)
-            again.discard(row["key"])
-        rows[row["key"]] = row
-        write_results(out_dir, list(rows.values()))
+        with _locked(out_dir):  # another sweep may write this table too: merge, lose none
+            if row["key"] in again:  # the replaced measurement is kept, not lost
+                superseded = read_results(out_dir, SUPERSEDED) + [rows[row["key"]]]
+                write_results(out_dir, superseded, SUPERSEDED)
+                again.discard(row["key"])
+            rows[row["key"]] = row
+            on_disk = {r["key"]: r for r in read_results(out_dir)}
+            write_results(out_dir, list({**on_disk, row["key"]: row}.values()))
         done += 1
         if progress is not None:
             progress(row, done, len(todo))
@@ -271,6 +277,23 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
             for future in as_completed(futures):
                 finished(future.result())
     return [rows[t.key] for t in trials if t.key in rows]
+
+
+@contextmanager
+def _locked(out_dir: Path) -> Iterator[None]:
+    """Hold ``out_dir``'s lock file (an advisory POSIX lock; none where fcntl is missing)
+    while a sweep reads and rewrites its tables."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: one sweep per folder at a time
+        yield
+        return
+    with open(Path(out_dir) / LOCK, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _run_ray(todo: list[Trial], finished: Callable, address: str | None, workers: int) -> None:
