@@ -65,8 +65,13 @@ def test_far_shaping_grows_with_the_error_outside_the_band_and_leaves_inside_alo
     expected = [0.01 * 0.4 * 0.25, 0.01, 0.01 * 1.25, 0.01 * 1.5, 0.01 * 2.0]
     assert np.allclose(task.cost(states), expected)
     assert SpeedTask(SpeedTaskConfig(band=5.0)).cost(states[1:]).tolist() == [0.01] * 4
-    learning = Recipe(far_cost=0.5).learning_task(SpeedTaskConfig(band=5.0))
-    assert learning.far_cost == 0.5 and learning.inband_cost == Recipe().inband_cost
+    recipe, plain = Recipe(far_cost=1.0), SpeedTaskConfig(band=5.0)
+    # in proportion to the drive's time constant over the discount's horizon, at most 1
+    assert recipe.learning_task(plain).far_cost == 0.0  # time constant unknown
+    assert recipe.learning_task(plain, 0.65).far_cost == pytest.approx(0.65 / 1.3)
+    assert recipe.learning_task(plain, 0.03).far_cost == pytest.approx(0.03 / 0.643, abs=1e-3)
+    assert recipe.learning_task(plain, 5.0).far_cost == 1.0
+    assert recipe.learning_task(plain, 0.65).inband_cost == Recipe().inband_cost
     with pytest.raises(ValueError, match="far_cost"):
         Recipe(far_cost=-1.0)
 
