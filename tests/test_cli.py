@@ -138,7 +138,7 @@ def test_collect_train_run_on_a_simulated_preset(tmp_path):
     """The user's path on a drive the package was not tuned on: the log, the controller and
     the run all carry that drive's band and loads."""
     from nfqdrive.control.nfq_controller import NFQController
-    from nfqdrive.experiments.motor import drive_band
+    from nfqdrive.evaluation.evaluate import drive_band
     from nfqdrive.plants.motors import load_motor
 
     runner = CliRunner()

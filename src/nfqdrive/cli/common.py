@@ -236,7 +236,7 @@ def sim_band(plant: Any) -> float:
     """The default band of a simulated drive, rad/s: the one `nfqdrive motor` uses for it
     (its free reachable speed / 24, at least 8 x its speed noise; 5 rad/s on the Tribot), so
     that `learn` and `collect` on the simulator give what `nfqdrive motor` gives."""
-    from nfqdrive.experiments.motor import drive_band
+    from nfqdrive.evaluation.evaluate import drive_band
 
     return drive_band(plant.params)
 

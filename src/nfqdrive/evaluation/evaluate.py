@@ -111,6 +111,19 @@ class Bench:
 TASK_TIME_CONSTANTS = 3.9
 
 
+def drive_band(params) -> float:
+    """A simulated drive's (``MotorParams``) default band, rad/s:
+    :func:`~nfqdrive.learning.identify.default_band` of its free reachable speed and its speed
+    noise (the paper's 5 rad/s on the Tribot), whatever load it learns on, so every load of
+    one drive is judged against one band."""
+    from nfqdrive.evaluation.tasks import SteadyStateMap
+    from nfqdrive.learning.identify import default_band
+    from nfqdrive.plants.dc_motor import DCMotor
+
+    reach = SteadyStateMap(DCMotor(params).drive_models()[0]).reachable_speed
+    return default_band(reach, params.speed_noise)
+
+
 def task_cycles(params, load, minimum: int = 100) -> int:
     """Cycles per evaluation task for a simulated drive: ``minimum``, or more for a slow one
     (:data:`TASK_TIME_CONSTANTS` of its 63 % step time at full duty)."""

@@ -17,13 +17,12 @@ from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTaskConfig
 from nfqdrive.evaluation import figures
 from nfqdrive.evaluation.bound import bang_bang_steps
-from nfqdrive.evaluation.evaluate import Bench, motor_bench
+from nfqdrive.evaluation.evaluate import Bench, drive_band, motor_bench
 from nfqdrive.evaluation.metrics import combine
 from nfqdrive.evaluation.rollout import rollout
-from nfqdrive.evaluation.tasks import SteadyStateMap, sequence_task
+from nfqdrive.evaluation.tasks import sequence_task
 from nfqdrive.experiments.reporting import fmt, write_results
 from nfqdrive.learning import LearningResult, Recipe, learn, learn_many
-from nfqdrive.learning.identify import default_band
 from nfqdrive.plants.dc_motor import DCMotor, LoadCondition, MotorParams, resolve_load
 from nfqdrive.plants.motors import load_motor
 
@@ -106,14 +105,6 @@ def setup(config: MotorExperimentConfig) -> Setup:
                        round(config.recipe.episodes * config.pooled_budget / len(loads)))
         recipe = dataclasses.replace(recipe, episodes=episodes)
     return Setup(params, SpeedTaskConfig(band=band, load_signal=signal), loads, evaluated, recipe)
-
-
-def drive_band(params: MotorParams) -> float:
-    """A simulated drive's default band, rad/s: :func:`default_band` of its free reachable
-    speed and its speed noise (the paper's 5 rad/s on the Tribot), whatever load it learns
-    on, so every load of one drive is judged against one band."""
-    reach = SteadyStateMap(DCMotor(params).drive_models()[0]).reachable_speed
-    return default_band(reach, params.speed_noise)
 
 
 def held_out_load(loads: tuple[LoadCondition, ...]) -> LoadCondition:
