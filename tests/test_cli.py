@@ -164,6 +164,10 @@ def test_collect_train_run_on_a_simulated_preset(tmp_path):
     result = runner.invoke(app, ["run", str(tmp_path / "c.npz"), *drive, "--targets", "80",
                                  "--quiet", "--no-realtime"])
     assert result.exit_code == 2 and "--targets" in result.output  # beyond the Pololu's reach
+    result = runner.invoke(app, ["run", str(tmp_path / "c.npz"), "--plant", "sim", "--targets",
+                                 "10", "--hold", "5", "--quiet", "--no-realtime"])
+    assert "learned on the simulated pololu-37d-30; this run simulates tribot-re35" in \
+        " ".join(result.output.split())  # --motor forgotten: said, not refused
 
 
 def test_the_simulated_drive_is_checked_before_anything_runs(tmp_path):

@@ -13,6 +13,7 @@ import numpy as np
 import typer
 
 from nfqdrive.cli.common import (
+    DEFAULT_MOTOR,
     MAX_SPEED,
     SIM_CYCLE_TIME,
     ConfigOpt,
@@ -51,6 +52,7 @@ from nfqdrive.cli.common import (
     sim_band,
     sim_motor,
     stop_at_failed_round,
+    warn,
 )
 
 MaxTargetOpt = Annotated[float | None, typer.Option(
@@ -625,7 +627,8 @@ def train(
     seconds = time.perf_counter() - start
     controller: NFQController = result.controller
     controller.q.metadata["training"] = {
-        "log": str(Path(log_path).resolve()), "transitions": len(transitions),
+        "log": str(Path(log_path).resolve()), "plant": log.metadata.get("plant"),
+        "transitions": len(transitions),
         "patterns": result.patterns, "seed": seed, "seconds": seconds,
         "recipe": recipe.to_dict()}
     controller.save(out)
@@ -681,6 +684,11 @@ def run(
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config,
                                       motor=motor)
+    learned_on = (controller.q.metadata.get("training") or {}).get("plant") or {}
+    if plant == "sim" and learned_on.get("class") == "DCMotor" \
+            and learned_on.get("motor", DEFAULT_MOTOR) != described["motor"]:
+        warn(f"the controller learned on the simulated {learned_on.get('motor', DEFAULT_MOTOR)}"
+             f"; this run simulates {described['motor']} (--motor)")
     try:
         models = _models(the_plant)
         check_speeds(levels, the_plant, models, "--targets")
