@@ -27,8 +27,6 @@ from nfqdrive.plants.protocol import Reading
         ({"inband_cost": 1.0}, "inband_cost"),
         ({"inband_cost": -0.1}, "inband_cost"),
         ({"load_signal": "torque"}, "load_signal"),
-        ({"far_cost": -0.5}, "far_cost"),
-        ({"far_cost": float("inf")}, "far_cost"),
     ],
 )
 def test_bad_task_configuration_gets_a_clear_error(kwargs, match):
@@ -54,26 +52,6 @@ def test_inband_shaping_grows_quadratically_to_the_edge_and_leaves_outside_cost_
     states = np.zeros((4, 4))
     states[:, 2] = [0.0, 2.5, -4.0, 6.0]
     assert np.allclose(task.cost(states), [0.0, 0.01 * 0.4 * 0.25, 0.01 * 0.4 * 0.64, 0.01])
-
-
-def test_far_shaping_grows_with_the_error_outside_the_band_and_leaves_inside_alone():
-    from nfqdrive.learning import Recipe
-
-    task = SpeedTask(SpeedTaskConfig(band=5.0, inband_cost=0.4, far_cost=0.5))
-    states = np.zeros((5, 4))
-    states[:, 2] = [2.5, -5.0, 65.0, -125.0, 245.0]  # 0, 12 and 24 bands beyond, 48 beyond
-    expected = [0.01 * 0.4 * 0.25, 0.01, 0.01 * 1.25, 0.01 * 1.5, 0.01 * 2.0]
-    assert np.allclose(task.cost(states), expected)
-    assert SpeedTask(SpeedTaskConfig(band=5.0)).cost(states[1:]).tolist() == [0.01] * 4
-    recipe, plain = Recipe(far_cost=1.0), SpeedTaskConfig(band=5.0)
-    # in proportion to the drive's time constant over the discount's horizon, at most 1
-    assert recipe.learning_task(plain).far_cost == 0.0  # time constant unknown
-    assert recipe.learning_task(plain, 0.65).far_cost == pytest.approx(0.65 / 1.3)
-    assert recipe.learning_task(plain, 0.03).far_cost == pytest.approx(0.03 / 0.643, abs=1e-3)
-    assert recipe.learning_task(plain, 5.0).far_cost == 1.0
-    assert recipe.learning_task(plain, 0.65).inband_cost == Recipe().inband_cost
-    with pytest.raises(ValueError, match="far_cost"):
-        Recipe(far_cost=-1.0)
 
 
 def test_integration_clips_and_rejects_bad_indices():

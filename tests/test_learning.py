@@ -188,18 +188,6 @@ def test_a_short_growing_batch_beats_the_untrained_network(tmp_path):
     assert len(result.snapshots) == 4
 
 
-def test_a_slow_drive_learns_with_the_far_shaping_its_time_constant_sets():
-    recipe = TINY.with_overrides({"far_cost": 1.0})
-    result = learn(DCMotor(load="heavy"), None, recipe, seed=0)
-    tau = result.identification.time_constant
-    assert tau > 0.5  # the Tribot's heavy load
-    expected = min(1.0, tau / recipe.horizon(tau))
-    assert result.controller.task.config.far_cost == pytest.approx(expected)
-    far = result.transitions.next_states[:, 2]
-    outside = np.abs(far) > 10 * result.controller.task.config.band
-    assert (result.transitions.costs[outside] > 0.01).all()  # c = 0.01 and more, far out
-
-
 def test_average_last_averages_the_newest_q_functions_and_leaves_collection_alone():
     plain = learn(DCMotor(), SpeedTaskConfig(), TINY.with_overrides({"average_last": 1}), seed=2)
     averaged = learn(DCMotor(), SpeedTaskConfig(), TINY.with_overrides({"average_last": 2}), seed=2)

@@ -37,11 +37,6 @@ def compress_speed_change(change: np.ndarray | float, band: float) -> np.ndarray
     return band * np.arcsinh(np.asarray(change, dtype=float) / band)
 
 
-#: The error, in bands beyond the band, over which :attr:`SpeedTaskConfig.far_cost` adds its
-#: full share to a cycle's cost: a drive's reachable speed under the default band (reach / 24).
-FAR_BANDS = 24.0
-
-
 @dataclass(frozen=True)
 class SpeedTaskConfig:
     """The speed-control task (paper section II), shared by learning, control and evaluation:
@@ -63,13 +58,6 @@ class SpeedTaskConfig:
     ``step_cost * inband_cost * (E / band)**2`` instead of nothing (0 = eq. (2) exactly). It
     makes the band's centre cheaper than its edge, where sensor noise and drift push the speed
     out; the evaluation still counts steps outside the band."""
-    far_cost: float = 0.0
-    """Shaping outside the band, >= 0: a cycle with |E| >= band costs ``step_cost * (1 +
-    far_cost * (|E| - band) / (FAR_BANDS * band))`` instead of ``step_cost`` (0 = eq. (2)
-    exactly; FAR_BANDS = 24 bands are a drive's reachable speed under the default band). Far
-    from the target, a cycle's delay then costs the error it leaves, not only the cycle, so
-    a reversal longer than the discount's horizon still has one best direction; the
-    evaluation still counts steps outside the band."""
     load_signal: str = "current"
     """The state's first input: ``"current"``, the measured armature current I in A (the
     paper), or ``"speed_change"``, the speed change since the last decision w_t - w_{t-1} in
@@ -97,8 +85,6 @@ class SpeedTaskConfig:
             )
         if not (math.isfinite(self.inband_cost) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"inband_cost must be in [0, 1), got {self.inband_cost}")
-        if not (math.isfinite(self.far_cost) and self.far_cost >= 0.0):
-            raise ValueError(f"far_cost must be a finite number >= 0, got {self.far_cost}")
         if self.load_signal not in LOAD_SIGNALS:
             raise ValueError(f"load_signal must be one of {sorted(LOAD_SIGNALS)}, got "
                              f"{self.load_signal!r}")
@@ -197,11 +183,7 @@ class SpeedTask:
 
     def cost(self, states: np.ndarray) -> np.ndarray:
         """Eq. (2): c(s) = 0 if |E| < band else c, for states of shape (N, 4); inside the band
-        ``c * inband_cost * (E / band)**2`` when ``inband_cost`` > 0, outside it
-        ``c * (1 + far_cost * (|E| - band) / (FAR_BANDS * band))`` when ``far_cost`` > 0."""
-        c, band = self.config.step_cost, self.config.band
+        ``c * inband_cost * (E / band)**2`` when ``inband_cost`` > 0."""
         error = states[:, 2]
-        inside = c * self.config.inband_cost * (error / band) ** 2
-        beyond = np.maximum(np.abs(error) - band, 0.0) / (FAR_BANDS * band)
-        return np.where(self.outside_band(error), c * (1.0 + self.config.far_cost * beyond),
-                        inside)
+        inside = self.config.step_cost * self.config.inband_cost * (error / self.config.band) ** 2
+        return np.where(self.outside_band(error), self.config.step_cost, inside)

@@ -266,10 +266,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
     """Markdown report of a section III run."""
     r = s.recipe
     ident = metrics["identification"]
-    outside = (f"c * (1 + {r.far_cost:g} * (|E| - band) / (24 band)) outside the band"
-               if r.far_cost > 0 else f"c = {s.task.step_cost:g} outside the band")
-    cost = (f"{outside}, c * {r.inband_cost:g} * (E / band)^2 inside (c = {s.task.step_cost:g})"
-            if r.inband_cost > 0 or r.far_cost > 0 else f"eq. (2), c = {s.task.step_cost:g}")
+    cost = (f"c = {s.task.step_cost:g} outside the band, c * {r.inband_cost:g} * "
+            "(E / band)^2 inside" if r.inband_cost > 0 else
+            f"eq. (2), c = {s.task.step_cost:g}")
     lines = [
         "# Section III: NFQ speed control of the simulated DC motor", "",
         f"Drive `{config.motor}`; identified in {ident['seconds']:.1f} s: reachable speed "

@@ -97,7 +97,7 @@ class GrowingBatch:
         self.identification = ident
         task = task if task is not None else SpeedTaskConfig(band=ident.band(),
                                                              load_signal=load_signal)
-        self.task = SpeedTask(recipe.learning_task(task, ident.time_constant))
+        self.task = SpeedTask(recipe.learning_task(task))
         self.cycles = recipe.episode_cycles(cycle_time, ident.time_constant)
         self.first = ident.trajectory.decisions  # the identification opens the budget
         # the budget is the paper's episodes of episode_seconds; a slow drive's longer

@@ -139,7 +139,7 @@ def train(
     if total < 1:
         raise ValueError(f"iterations must be >= 1, got {total}")
     streams = Streams.from_seed(seed)
-    learning_task = SpeedTask(recipe.learning_task(task, time_constant))
+    learning_task = SpeedTask(recipe.learning_task(task))
     if transitions.state_dim != 4:
         raise ValueError(f"the speed task's transitions have 4 state columns (I, U, E, w), got "
                          f"{transitions.state_dim}")

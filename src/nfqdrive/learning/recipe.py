@@ -70,13 +70,6 @@ class Recipe:
     inband_cost: float = 0.95
     """Cost shaping inside the band while learning (:attr:`SpeedTaskConfig.inband_cost`): a cycle
     with error E inside the band costs c * this * (E / band)^2; 0 = eq. (2) exactly."""
-    far_cost: float = 0.0
-    """Cost shaping outside the band while learning, per drive time constant over the
-    discount's horizon (:meth:`learning_task`): a cycle with |E| >= band costs c * (1 + k *
-    (|E| - band) / (24 band)) with k = this * min(1, tau / horizon) for a drive of identified
-    time constant tau (:attr:`SpeedTaskConfig.far_cost`). A large reversal takes a few tau;
-    where that outlasts the horizon, eq. (2) alone leaves every action there nearly the same
-    value, and a drive that settles within a cycle needs no shaping. 0 = eq. (2)."""
     average_last: int = 5
     """The controller averages the Q-functions of the last this many NFQ calls
     (:meth:`~nfqdrive.nfq.QFunction.average`: one network, this many times as wide);
@@ -123,9 +116,6 @@ class Recipe:
                              f"{self.target_fraction!r}")
         if not (isinstance(self.inband_cost, int | float) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"Recipe.inband_cost must be in [0, 1), got {self.inband_cost!r}")
-        if not (isinstance(self.far_cost, int | float) and not isinstance(self.far_cost, bool)
-                and math.isfinite(self.far_cost) and self.far_cost >= 0.0):
-            raise ValueError(f"Recipe.far_cost must be a number >= 0, got {self.far_cost!r}")
         for name in ("episode_seconds", "discount_horizon", "episode_time_constants",
                      "discount_time_constants", "discount_horizon_max"):
             value = getattr(self, name)
@@ -161,13 +151,9 @@ class Recipe:
         return dataclasses.replace(self.nfq, discount=self.discount(cycle_time, time_constant),
                                    seed=int(seed))
 
-    def learning_task(self, task: SpeedTaskConfig, time_constant: float = 0.0
-                      ) -> SpeedTaskConfig:
-        """``task`` with the recipe's cost shaping for a drive of ``time_constant`` s (0:
-        unknown, no shaping outside the band): the task learning optimises."""
-        share = min(1.0, max(0.0, float(time_constant)) / self.horizon(time_constant))
-        return dataclasses.replace(task, inband_cost=float(self.inband_cost),
-                                   far_cost=float(self.far_cost) * share)
+    def learning_task(self, task: SpeedTaskConfig) -> SpeedTaskConfig:
+        """``task`` with the recipe's cost shaping: the task learning optimises."""
+        return dataclasses.replace(task, inband_cost=float(self.inband_cost))
 
     def describe(self, cycle_time: float, time_constant: float = 0.0) -> str:
         """One line on what the recipe does at ``cycle_time`` s for a drive of
