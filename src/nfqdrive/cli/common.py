@@ -36,14 +36,14 @@ MotorsOpt = Annotated[int | None, typer.Option(
     "--motors", min=1, max=16, help="Motors: for sim, how many to simulate (default 1); for "
     "serial, the number the board must report (default: whatever it reports).")]
 MotorOpt = Annotated[str | None, typer.Option(
-    "--motor", help="With --plant sim: the simulated drive, a preset (tribot-re35, "
+    "--motor", help="The simulated drive (--plant sim, sim-board): a preset (tribot-re35, "
     "maxon-re25-gp26, pololu-37d-30, faulhaber-2342-24cr, magmotor-c40-flywheel; "
     "docs/motors.md) or a motor file, as `nfqdrive motor --motor` takes (default: "
-    "tribot-re35).")]
+    "tribot-re35); a simulated board names it in HELLO, so the host has its model.")]
 LoadOpt = Annotated[str | None, typer.Option(
     "--load", help="Simulated load per motor, comma-separated, or one for all: the drive's "
     "loads (the Tribot's: air, the wheel in the air; floor; heavy). Default: the drive's "
-    "first (air). Only for --plant sim.")]
+    "first (air). Only for a simulated drive (--plant sim, sim-board).")]
 LoadSignalOpt = Annotated[str | None, typer.Option(
     "--load-signal", help="The state's first input: 'current' (the measured current, A: the "
     "paper) or 'speed-change' (the speed change since the last cycle, rad/s: it tells loads "
@@ -221,24 +221,22 @@ def loads(spec: str | None, n: int, params: Any = None) -> list[str]:
 def sim_motor(motor: str | None, cycle_time: float | None) -> Any:
     """The ``MotorParams`` of ``--motor`` (a preset or a motor file; default the Tribot's),
     at ``--cycle-time`` s if given."""
-    import dataclasses
-
     from nfqdrive.plants.motors import load_motor
 
     try:
         params = load_motor(motor or DEFAULT_MOTOR).params
     except (OSError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--motor") from None
-    return params if cycle_time is None else dataclasses.replace(params, cycle_time=cycle_time)
+    return params if cycle_time is None else params.replace(cycle_time=cycle_time)
 
 
-def sim_band(plant: Any) -> float:
-    """The default band of a simulated drive, rad/s: the one `nfqdrive motor` uses for it
-    (its free reachable speed / 24, at least 8 x its speed noise; 5 rad/s on the Tribot), so
-    that `learn` and `collect` on the simulator give what `nfqdrive motor` gives."""
+def sim_band(motor: str | None, cycle_time: float | None) -> float:
+    """The default band of the simulated drive ``--motor``, rad/s: the one `nfqdrive motor`
+    uses for it (:func:`~nfqdrive.evaluation.evaluate.drive_band`), so that `learn` and
+    `collect` on the simulator give what `nfqdrive motor` gives."""
     from nfqdrive.evaluation.evaluate import drive_band
 
-    return drive_band(plant.params)
+    return drive_band(sim_motor(motor, cycle_time))
 
 
 def user_plant(spec: str) -> tuple[Any, dict[str, Any]]:

@@ -78,12 +78,8 @@ def register(app: typer.Typer) -> None:
 def sim_board(
     motors: Annotated[int, typer.Option("--motors", min=1, max=16,
                                         help="Motor channels.")] = 1,
-    motor: Annotated[str | None, typer.Option(
-        "--motor", help="The simulated drive: a preset (docs/motors.md) or a motor file "
-        "(default: tribot-re35). HELLO names it, so the host has its model.")] = None,
-    load: Annotated[str | None, typer.Option(
-        "--load", help="Load per motor (comma-separated) or one for all, of the drive's loads "
-        "(the Tribot's: air, floor, heavy; default: the drive's first).")] = None,
+    motor: MotorOpt = None,
+    load: LoadOpt = None,
     seed: SeedOpt = 0,
     latency: Annotated[int, typer.Option("--latency", min=0, max=100, help="Cycles between a "
                                          "SET and the reading that reflects it (1 = like a "
@@ -327,6 +323,8 @@ def collect(
     recipe = recipe_from(config)
     streams = Streams.from_seed(seed)
     signal = pick_load_signal(load_signal, load)
+    if band is None and plant == "sim" and policy in DRIVERS:
+        band = sim_band(motor, cycle_time)  # the simulated drive's, as `nfqdrive motor` and `learn`
     controller = _controller(policy, SpeedTaskConfig(band=band if band is not None else
                                                      SpeedTaskConfig().band,
                                                      load_signal=signal),
@@ -343,10 +341,6 @@ def collect(
     except typer.BadParameter:
         close(the_plant)
         raise
-    if band is None and plant == "sim" and policy in DRIVERS:
-        band = sim_band(the_plant)  # the simulated drive's, as `nfqdrive motor` and `learn`
-        controller = _controller(policy, SpeedTaskConfig(band=band, load_signal=signal),
-                                 epsilon, streams.exploration)
     results: list = []
     period = cycle_time or the_plant.cycle_time
     live = None if quiet else LiveView("collect", episodes * cycles, period)
@@ -485,6 +479,8 @@ def learn(
                                  param_hint="--out")
     recipe = recipe_from(config)
     signal = pick_load_signal(load_signal, load)
+    if band is None and plant == "sim":  # the simulated drive's band, as `nfqdrive motor`
+        band = sim_band(motor, cycle_time)
     task = None if band is None else SpeedTaskConfig(band=band, load_signal=signal)
     the_plant, described = open_plant(plant, motors=motors, load=load, cycle_time=cycle_time,
                                       timeout=timeout, driver_config=driver_config,
@@ -493,8 +489,6 @@ def learn(
     stopped: str | None = None
     try:
         _check_max_target(max_target, the_plant)  # within what the plant can do
-        if task is None and plant == "sim":  # the simulated drive's band, as `nfqdrive motor`
-            task = SpeedTaskConfig(band=sim_band(the_plant), load_signal=signal)
         period = cycle_time or the_plant.cycle_time
         live = None if quiet else LiveView("learn", recipe.episode_cycles(period)
                                            * recipe.episodes_per_fit, period, every=5.0)
