@@ -423,7 +423,7 @@ def test_a_sim_board_of_another_drive_gives_the_host_its_model(cli, tmp_path: Pa
     assert result.exit_code == 2 and "this drive's loads" in " ".join(result.output.split())
 
 
-
+def test_collect_train_run_end_to_end_over_the_serial_sim_board(cli, tmp_path: Path):
     from nfqdrive.data import read_log
     from nfqdrive.learning.collection import episode_lengths
 
