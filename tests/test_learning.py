@@ -24,7 +24,7 @@ from nfqdrive.learning.collection import (
     open_log,
 )
 from nfqdrive.learning.growing_batch import learn_many
-from nfqdrive.learning.patterns import relabel, start_network, with_equivalent_actions
+from nfqdrive.learning.patterns import relabel, start_network
 from nfqdrive.nfq import NFQConfig, Transitions
 from nfqdrive.plants.dc_motor import DCMotor
 from user_plants import FirstOrderMotor
@@ -99,7 +99,7 @@ def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
     _, made = collect_episodes(plant, ctl, task, np.array([[40.0], [-20.0]]), 30, seed=1)
     data = made.transitions
     more = relabel(data, task, 2, np.random.default_rng(0), near_fraction=0.5, limit=99.0)
-    assert len(more) >= 3 * len(data)  # beyond: the rows of actions equivalent at U's limits
+    assert len(more) == 3 * len(data)
     np.testing.assert_array_equal(more.states[:len(data)], data.states)
     copy = slice(len(data), 2 * len(data))
     assert np.array_equal(more.states[copy][:, [0, 1, 3]], data.states[:, [0, 1, 3]])
@@ -108,33 +108,6 @@ def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
     np.testing.assert_allclose(implied, more.next_states[copy, 2] + more.next_states[copy, 3])
     assert np.abs(implied).max() <= 99.0
     np.testing.assert_array_equal(more.costs, task.cost(more.next_states))
-
-
-def test_actions_that_run_into_a_limit_of_u_share_their_pattern():
-    task = SpeedTask()  # dU in (-0.3, -0.1, -0.01, 0, 0.01, 0.1, 0.3), U in [-1, 1]
-    index = {value: i for i, value in enumerate(task.config.action_values)}
-    # U_prev, dU taken, U after: saturated at +1, reaching +1 from 0.95,
-    # reaching -1 from -0.9, and one far from both limits
-    rows = [(1.0, 0.3, 1.0), (0.95, 0.1, 1.0), (-0.9, -0.3, -1.0), (0.2, 0.1, 0.3)]
-    states = np.array([[0.5, u_prev, -40.0, 30.0] for u_prev, _, _ in rows])
-    next_states = np.array([[0.4, u, -41.0, 31.0] for _, _, u in rows])
-    data = Transitions(states, [index[du] for _, du, _ in rows], [0.01, 0.01, 0.01, 0.0],
-                       next_states, np.zeros(4, dtype=bool))
-    more = with_equivalent_actions(data, task)
-    np.testing.assert_array_equal(more.states[:4], data.states)
-    extra = {(int(r), int(a)) for r, a in zip(
-        [int(np.flatnonzero((data.states == s).all(axis=1))[0]) for s in more.states[4:]],
-        more.actions[4:], strict=True)}
-    assert extra == {(0, index[0.0]), (0, index[0.01]), (0, index[0.1]),  # every dU >= 0 at 1
-                     (1, index[0.3]),  # 0.95 + 0.3 is clipped to 1 too; 0.95 + 0.01 is not
-                     (2, index[-0.1])}  # -0.9 - 0.1 reaches -1 as -0.3 does; -0.01 not
-    for row, action in extra:  # each a copy of its row under the other action
-        copy = next(i for i in range(4, len(more)) if more.actions[i] == action
-                    and (more.states[i] == data.states[row]).all())
-        np.testing.assert_array_equal(more.next_states[copy], data.next_states[row])
-        assert more.costs[copy] == data.costs[row]
-    inside = Transitions(states[3:], [index[0.1]], [0.0], next_states[3:], [False])
-    assert with_equivalent_actions(inside, task) is inside  # nothing at a limit: unchanged
 
 
 def test_motors_under_different_loads_train_within_their_own_reach(tmp_path):
@@ -151,13 +124,10 @@ def test_motors_under_different_loads_train_within_their_own_reach(tmp_path):
     assert reach[0] > 1.15 * reach[1]  # the free wheel runs faster than the heavy one
     assert (np.abs(run.targets) <= run.limits).all()
     assert np.abs(run.targets[:, 0]).max() > run.limits[1]  # beyond the heavy wheel's range
-    # the identification's rows, their relabelled copies, then (equivalent actions at U's
-    # limits) copies of some of those rows
-    recorded = len(run.recorded[0])
-    patterns = run.patterns[0]
-    targets = patterns.states[:3 * recorded, 2] + patterns.states[:3 * recorded, 3]
-    motor = np.tile([0, 1], 3 * recorded // 2)  # rows go motor by motor
-    copies = slice(recorded, None)  # the relabelled rows
+    patterns = run.patterns[0]  # the identification's rows and their relabelled copies
+    targets = patterns.states[:, 2] + patterns.states[:, 3]
+    motor = np.tile([0, 1], len(patterns) // 2)  # rows go motor by motor
+    copies = slice(len(patterns) // 3, None)  # the relabelled rows
     assert (np.abs(targets[copies]) <= run.limits[motor[copies]] + 1e-9).all()
     assert np.abs(targets[copies][motor[copies] == 0]).max() > run.limits[1]
     header = read_log(tmp_path / "log.parquet").metadata
@@ -281,9 +251,7 @@ def test_offline_training_runs_the_recipe_and_is_reproducible(tmp_path):
     recipe = TINY.with_overrides({"offline_iterations": 4, "average_last": 2})
     a = train(made.transitions, task.config, recipe, cycle_time=0.033, target_limit=99.0, seed=5)
     b = train(made.transitions, task.config, recipe, cycle_time=0.033, target_limit=99.0, seed=5)
-    # every row and one relabelled copy, each with its equivalent actions at U's limits
-    assert a.patterns == 2 * len(with_equivalent_actions(made.transitions, task)) > 2 * 900
-    assert [n for n, _ in a.snapshots] == [2, 4]
+    assert a.patterns == 2 * 900 and [n for n, _ in a.snapshots] == [2, 4]
     states = made.transitions.states[:50]
     np.testing.assert_array_equal(a.controller.q(states), b.controller.q(states))
     with pytest.raises(ValueError, match="iterations"):

@@ -42,27 +42,7 @@ def relabel(transitions: Transitions, task: SpeedTask, copies: int, rng: np.rand
         targets[near] = np.clip(transitions.states[near, 3] + rng.normal(
             0.0, 3.0 * task.config.band, int(near.sum())), -limit[near], limit[near])
         parts.append(with_targets(transitions, task, targets))
-    return with_equivalent_actions(Transitions.concatenate(parts), task)
-
-
-def with_equivalent_actions(transitions: Transitions, task: SpeedTask) -> Transitions:
-    """The rows plus, for every row whose action ran into a limit of U, the same row under each
-    other action that integrates to the same U (at U = 1 every dU >= 0 leaves U at 1).
-
-    Those actions did the same thing, so they get the same pattern; without it the network
-    extrapolates their values where the data holds only one of them, and a saturated drive's
-    no-op actions can look cheaper than the step out of saturation (a bogus minimum that the
-    targets' min over actions then spreads to every action of the state)."""
-    u_previous, u = transitions.states[:, 1], transitions.next_states[:, 1]
-    reached = np.clip(u_previous[:, None] + task.action_values[None, :], task.config.u_min,
-                      task.config.u_max)
-    same = np.abs(reached - u[:, None]) <= 1e-9
-    same[np.arange(len(transitions)), transitions.actions] = False
-    rows, actions = np.nonzero(same)
-    if rows.size == 0:
-        return transitions
-    return transitions + Transitions(transitions.states[rows], actions, transitions.costs[rows],
-                                     transitions.next_states[rows], transitions.terminal[rows])
+    return Transitions.concatenate(parts)
 
 
 def start_network(task: SpeedTask, recipe: Recipe, seed: int,
