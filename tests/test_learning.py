@@ -24,7 +24,7 @@ from nfqdrive.learning.collection import (
     open_log,
 )
 from nfqdrive.learning.growing_batch import learn_many
-from nfqdrive.learning.patterns import relabel, start_network
+from nfqdrive.learning.patterns import relabel, spread_equivalent_actions, start_network
 from nfqdrive.nfq import NFQConfig, Transitions
 from nfqdrive.plants.dc_motor import DCMotor
 from user_plants import FirstOrderMotor
@@ -103,11 +103,45 @@ def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
     np.testing.assert_array_equal(more.states[:len(data)], data.states)
     copy = slice(len(data), 2 * len(data))
     assert np.array_equal(more.states[copy][:, [0, 1, 3]], data.states[:, [0, 1, 3]])
-    assert np.array_equal(more.actions[copy], data.actions)
+    dU = np.asarray(task.action_values)
+    inside = np.abs(data.next_states[:, 1]) < 1.0  # rows off a limit keep their action
+    assert inside.sum() > 20 and (~inside).sum() >= 2
+    assert np.array_equal(more.actions[copy][inside], data.actions[inside])
+    reached = np.clip(more.states[:, 1] + dU[more.actions], -1.0, 1.0)
+    np.testing.assert_allclose(reached, more.next_states[:, 1], atol=1e-12)
     implied = more.states[copy, 2] + more.states[copy, 3]  # one target for s and s'
     np.testing.assert_allclose(implied, more.next_states[copy, 2] + more.next_states[copy, 3])
     assert np.abs(implied).max() <= 99.0
     np.testing.assert_array_equal(more.costs, task.cost(more.next_states))
+
+
+def test_a_step_into_a_limit_of_u_is_spread_over_the_actions_that_reach_it():
+    task = SpeedTask()
+    dU = np.asarray(task.action_values)  # -0.3, -0.1, -0.01, 0, 0.01, 0.1, 0.3
+    n = 4000
+    u_previous = np.repeat([1.0, 0.95, 0.0, -1.0], n)
+    recorded = np.repeat([6, 5, 3, 0], n)
+    u = np.clip(u_previous + dU[recorded], -1.0, 1.0)
+    states = np.column_stack([np.ones(4 * n), u_previous, np.full(4 * n, 5.0), np.zeros(4 * n)])
+    next_states = np.column_stack([np.ones(4 * n), u, np.full(4 * n, 4.0), np.ones(4 * n)])
+    data = Transitions(states, recorded, task.cost(next_states), next_states,
+                       np.zeros(4 * n, dtype=bool))
+    spread = spread_equivalent_actions(data, task, np.random.default_rng(3))
+    np.testing.assert_array_equal(spread.states, data.states)
+    np.testing.assert_array_equal(spread.next_states, data.next_states)
+    np.testing.assert_array_equal(spread.costs, data.costs)
+    np.testing.assert_allclose(np.clip(u_previous + dU[spread.actions], -1, 1), u, atol=1e-12)
+    equivalents = {0: [3, 4, 5, 6], 1: [5, 6], 2: [3], 3: [0, 1, 2, 3]}
+    for group, allowed in equivalents.items():
+        drawn = np.bincount(spread.actions[group * n:(group + 1) * n], minlength=7) / n
+        np.testing.assert_allclose(drawn[allowed], 1 / len(allowed), atol=0.04)
+        assert np.isclose(drawn[allowed].sum(), 1.0)
+    again = spread_equivalent_actions(data, task, np.random.default_rng(3))
+    np.testing.assert_array_equal(again.actions, spread.actions)
+    inside = slice(2 * n, 3 * n)
+    unsaturated = Transitions(states[inside], recorded[inside], data.costs[inside],
+                              next_states[inside], data.terminal[inside])
+    assert spread_equivalent_actions(unsaturated, task, np.random.default_rng(3)) is unsaturated
 
 
 def test_motors_under_different_loads_train_within_their_own_reach(tmp_path):

@@ -65,7 +65,8 @@ def test_a_short_run_on_another_preset_beats_the_untrained_network(tmp_path):
     from nfqdrive.learning.patterns import start_network
     from nfqdrive.nfq import NFQConfig
 
-    recipe = Recipe(episodes=12, relabel_targets=4, average_last=1,
+    # 20 episodes: at 12 the outcome is a draw over seeds (1.4 to 14 against 21.6 untrained)
+    recipe = Recipe(episodes=20, relabel_targets=4, average_last=1,
                     nfq=NFQConfig(hidden=(10, 10), epochs=300))
     config = MotorExperimentConfig(recipe=recipe, motor="faulhaber-2342-24cr",
                                    loads=("nominal",), eval_tasks=8, curve_seeds=0)

@@ -25,9 +25,37 @@ def recorded_targets(transitions: Transitions) -> np.ndarray:
     return transitions.states[:, 2] + transitions.states[:, 3]
 
 
+def spread_equivalent_actions(transitions: Transitions, task: SpeedTask,
+                              rng: np.random.Generator) -> Transitions:
+    """The rows, each whose action ran into a limit of U relabelled with one of the actions
+    that reach the same U, drawn uniformly (at U = u_max every dU >= 0 leaves U at u_max).
+
+    A controller that sits at a limit records the same step under one action only. The others
+    are then never fitted there, and the targets' min over actions picks up whatever the
+    network extrapolates for them; a low guess for one unfitted no-op spreads to the whole
+    state and can hold U at the limit for good. Spreading the rows fits every equivalent
+    action to the same outcome without adding rows, so the pattern weights stay as recorded.
+    """
+    u_previous, u = transitions.states[:, 1], transitions.next_states[:, 1]
+    reached = np.clip(u_previous[:, None] + np.asarray(task.action_values)[None, :],
+                      task.config.u_min, task.config.u_max)
+    same = np.abs(reached - u[:, None]) <= 1e-9
+    count = same.sum(axis=1)
+    shared = count > 1
+    if not shared.any():
+        return transitions
+    pick = rng.integers(0, count[shared])
+    actions = transitions.actions.copy()
+    actions[shared] = np.argmax(np.cumsum(same[shared], axis=1) > pick[:, None], axis=1)
+    return Transitions(transitions.states, actions, transitions.costs,
+                       transitions.next_states, transitions.terminal)
+
+
 def relabel(transitions: Transitions, task: SpeedTask, copies: int, rng: np.random.Generator,
             *, near_fraction: float, limit: float | np.ndarray) -> Transitions:
-    """The rows under ``task``'s cost, plus ``copies`` versions with random targets.
+    """The rows under ``task``'s cost, plus ``copies`` versions with random targets, each row
+    that ran into a limit of U under one of its equivalent actions
+    (:func:`spread_equivalent_actions`).
 
     A share ``near_fraction`` of the new targets lies near the recorded speed (normal, std
     three bands, clipped to the range), the rest uniform within +- ``limit`` rad/s (one for
@@ -42,7 +70,7 @@ def relabel(transitions: Transitions, task: SpeedTask, copies: int, rng: np.rand
         targets[near] = np.clip(transitions.states[near, 3] + rng.normal(
             0.0, 3.0 * task.config.band, int(near.sum())), -limit[near], limit[near])
         parts.append(with_targets(transitions, task, targets))
-    return Transitions.concatenate(parts)
+    return spread_equivalent_actions(Transitions.concatenate(parts), task, rng)
 
 
 def start_network(task: SpeedTask, recipe: Recipe, seed: int,
