@@ -1,5 +1,12 @@
 """Tests for sweeps of trials (nfqdrive.trials) and ``nfqdrive sweep``."""
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 from typer.testing import CliRunner
 
@@ -176,3 +183,55 @@ def test_the_code_version_changes_with_the_source(tmp_path, monkeypatch):
     finally:
         monkeypatch.undo()
         runner.code_version.cache_clear()
+
+
+SLOW_TRIAL = '''
+import os, time
+from pathlib import Path
+
+def trial(settings, seed):
+    Path(settings["dir"], f"worker{seed}").write_text(str(os.getpid()))
+    time.sleep(120)
+    return {}
+'''
+
+SWEEP = '''
+import sys
+sys.path.insert(0, sys.argv[1])
+from nfqdrive.trials import Trial, run_trials
+trials = [Trial("slow", "slow_trial:trial", seed, {"dir": sys.argv[1]}) for seed in (0, 1)]
+run_trials(trials, sys.argv[1] + "/out", workers=2)
+'''
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (Linux /proc)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads Linux's /proc")
+def test_local_workers_end_when_the_sweep_is_killed(tmp_path):
+    """A sweep killed outright (SIGKILL: no handler runs) leaves no worker running trials."""
+    (tmp_path / "slow_trial.py").write_text(SLOW_TRIAL)
+    sweep = subprocess.Popen([sys.executable, "-c", SWEEP, str(tmp_path)])
+    try:
+        files = [tmp_path / "worker0", tmp_path / "worker1"]
+        deadline = time.monotonic() + 90
+        while not all(f.exists() and f.read_text() for f in files):
+            assert time.monotonic() < deadline and sweep.poll() is None, "workers never started"
+            time.sleep(0.2)
+        workers = [int(f.read_text()) for f in files]
+        assert all(_running(pid) for pid in workers)
+    finally:
+        sweep.kill()
+        sweep.wait()
+    deadline = time.monotonic() + 15
+    while any(_running(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [pid for pid in workers if _running(pid)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "workers outlived their sweep"

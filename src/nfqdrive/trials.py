@@ -272,11 +272,29 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
             finished(run_one(trial))
     else:
         # spawn: fresh interpreters (no forked torch or numba state, as a cluster node has)
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                 initializer=_exit_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(run_one, trial) for trial in todo]
             for future in as_completed(futures):
                 finished(future.result())
     return [rows[t.key] for t in trials if t.key in rows]
+
+
+def _exit_with_parent(parent: int, every: float = 1.0) -> None:
+    """In a local worker: end this process within ``every`` seconds of the sweep's own end.
+
+    A sweep stopped by SIGTERM or SIGKILL cannot stop its pool, and the workers would go on
+    running trials no one collects; an orphan is re-parented, which a daemon thread notices.
+    """
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 @contextmanager
