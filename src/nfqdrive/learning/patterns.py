@@ -37,9 +37,8 @@ def spread_equivalent_actions(transitions: Transitions, task: SpeedTask,
     action to the same outcome without adding rows, so the pattern weights stay as recorded.
     """
     u_previous, u = transitions.states[:, 1], transitions.next_states[:, 1]
-    reached = np.clip(u_previous[:, None] + np.asarray(task.action_values)[None, :],
-                      task.config.u_min, task.config.u_max)
-    same = np.abs(reached - u[:, None]) <= 1e-9
+    reached = task.integrate(u_previous[:, None], np.arange(task.n_actions)[None, :])
+    same = np.abs(reached - u[:, None]) <= 1e-9  # the tolerance episodes.transitions keeps
     count = same.sum(axis=1)
     shared = count > 1
     if not shared.any():
