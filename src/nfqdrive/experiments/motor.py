@@ -285,9 +285,7 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
         f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else ""),
         f"- training targets within +-{r.target_fraction:.0%} of the reachable speed "
         f"({r.low_target_share:.0%} of the episodes within +-20 % of that); cost {cost}, "
-        "charged on the state each action leads to"
-        + (f"; advantage learning (alpha {r.nfq.advantage_learning:g}: every action's gap to "
-           "the best widened by 1 / (1 - alpha))" if r.nfq.advantage_learning > 0 else ""),
+        "charged on the state each action leads to",
         f"- transitions: {metrics['transitions']} ({metrics['interaction_seconds']:.0f} s of "
         f"interaction); NFQ training time {metrics['training_seconds']:.1f} s", "",
         "## Against the bound", "",

@@ -88,13 +88,10 @@ class Recipe:
     iterations' cost propagation unfinished (gamma^60 is 0.22 at 1.3 s, 0.35 at 1.9 s), and
     measured worse on the slowest drives (docs/measured-settings.md). An explicit
     :attr:`discount_horizon` above it still applies."""
-    nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20), delta_max=1.0,
-                                                             advantage_learning=0.5))
-    """Network and Rprop settings: hidden layers of 20 instead of the paper's 10; Rprop's
+    nfq: NFQConfig = field(default_factory=lambda: NFQConfig(hidden=(20, 20), delta_max=1.0))
+    """Network and Rprop settings: hidden layers of 20 instead of the paper's 10, and Rprop's
     largest step 1 instead of 50, because over 30 warm-started NFQ calls the larger steps let
-    weights grow to 1e4-1e5 and late calls unlearn a good controller; and advantage learning
-    (alpha 0.5: every action's gap to the best doubled), because the cost of starting a long
-    reversal one cycle late is smaller than the network's fit error
+    weights grow to 1e4-1e5 and late calls unlearn a good controller
     (docs/measured-settings.md). Its ``discount`` and ``seed`` are set per run from
     :attr:`discount_horizon` and the run's seed."""
 
