@@ -35,7 +35,9 @@ What was tried for the training path (``--explore``; best of 3, seconds per iter
     reference under torch.compile, 2 threads                           2.18
 
 - kept: no autograd (hand-written backward with torch's fused ``tanh_backward`` /
-  ``sigmoid_backward``), hidden units in tanh form, biases folded into the matmuls through a
+  ``sigmoid_backward``), hidden units in tanh form (u computed as 2 sigmoid(2 s z) - 1:
+  torch's tanh runs MKL's vector math, whose generic path on AMD CPUs made the whole fit 1.6x
+  slower; ``bench_batched.py --explore``), biases folded into the matmuls through a
   row of ones, the output unit's weights folded into tiny matrices, one flat parameter array
   with a NumPy Rprop update; patterns in 16 chunks (lengths whole SIMD steps), buffers
   chunk-major so one batched matmul per layer covers every chunk (and every member of a
