@@ -19,9 +19,7 @@ Variants: one separate ``fit`` with 1 thread (its default; the learning curve to
 seeds one after another like this) and with 2; ``fit_many`` over K members with 1 and 2
 threads. The goal is K = 5 batched in <= 2x the wall time of one member.
 
-``--explore`` also times hidden units by ``torch.tanh_`` instead of 2 sigmoid(2 s z) - 1
-(``RpropTrainer._TANH_BY_SIGMOID = False``), for one fit and for K members, and, for K
-members: torch's own OpenMP threads instead of the trainer's
+``--explore`` also times, for K members: torch's own OpenMP threads instead of the trainer's
 pattern split (``RpropTrainer._SPLIT_PATTERNS = False``); the whole chunk range as one block
 (no scratch reuse: every member's activations kept for every pattern, as a plain batched
 trainer would); and every weight gradient in the dW orientation (none transposed).
@@ -83,13 +81,9 @@ def variants(n: int, members: int, explore: bool) -> dict[str, Callable[[], obje
     starts = [warm_start(t, seed) for seed, t in enumerate(sets)]
     configs = [NFQConfig(hidden=(20, 20), seed=seed) for seed in range(members)]
 
-    def separate(threads: int, **trainer: object) -> Callable[[], object]:
-        def run() -> object:
-            with patched(RpropTrainer, **trainer):
-                return fit(sets[0], ACTIONS, configs[0], ITERATIONS, q=starts[0],
+    def separate(threads: int) -> Callable[[], object]:
+        return lambda: fit(sets[0], ACTIONS, configs[0], ITERATIONS, q=starts[0],
                            threads=threads)
-
-        return run
 
     def batched(threads: int, **trainer: object) -> Callable[[], object]:
         def run() -> object:
@@ -105,10 +99,6 @@ def variants(n: int, members: int, explore: bool) -> dict[str, Callable[[], obje
         f"fit_many, K = {members}, 2 threads": batched(2),
     }
     if explore:
-        runs["one separate fit, 1 thread, torch.tanh_ (no sigmoid route)"] = separate(
-            1, _TANH_BY_SIGMOID=False)
-        runs[f"fit_many, K = {members}, 2 threads, torch.tanh_ (no sigmoid route)"] = batched(
-            2, _TANH_BY_SIGMOID=False)
         runs[f"fit_many, K = {members}, 2 OpenMP threads (no pattern split)"] = batched(
             2, _SPLIT_PATTERNS=False)
         runs[f"fit_many, K = {members}, 2 threads, one block (no scratch reuse)"] = batched(

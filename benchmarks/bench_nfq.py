@@ -35,9 +35,7 @@ What was tried for the training path (``--explore``; best of 3, seconds per iter
     reference under torch.compile, 2 threads                           2.18
 
 - kept: no autograd (hand-written backward with torch's fused ``tanh_backward`` /
-  ``sigmoid_backward``), hidden units in tanh form (u computed as 2 sigmoid(2 s z) - 1:
-  torch's tanh runs MKL's vector math, whose generic path on AMD CPUs made the whole fit 1.6x
-  slower; ``bench_batched.py --explore``), biases folded into the matmuls through a
+  ``sigmoid_backward``), hidden units in tanh form, biases folded into the matmuls through a
   row of ones, the output unit's weights folded into tiny matrices, one flat parameter array
   with a NumPy Rprop update; patterns in 16 chunks (lengths whole SIMD steps), buffers
   chunk-major so one batched matmul per layer covers every chunk (and every member of a
@@ -54,7 +52,9 @@ What was tried for the training path (``--explore``; best of 3, seconds per iter
   or 4-8 chunks, suit a single 10-unit net, but 5 batched 20-unit members run 5-8 % faster
   in 16, and the chunking must not depend on K); also measured and dropped while batching
   (``benchmarks/bench_batched.py``): blocks of one chunk and part of the members (fit the L2
-  cache, but many more ops: slower with threads), NumPy's tanh (no faster than torch's),
+  cache, but many more ops: slower with threads), NumPy's tanh (no faster than torch's), tanh
+  as 2 sigmoid(2 s z) - 1 (1.6x faster on AMD CPUs, where torch's tanh runs MKL's generic
+  path, but a worse fit: docs/benchmarks.md),
   TorchScript blocks (no gain, and deprecated).
 """
 

@@ -385,10 +385,10 @@ class RpropTrainer:
     - hidden units run in tanh form: a sigmoid unit keeps u = tanh(z / 2) (sigmoid(z) =
       (1 + u) / 2), whose affine part is folded into the next layer's weights each epoch
       (``_effective_weights``). u saturates to exactly +-1, where sigmoid's outputs (and
-      deltas) become subnormal floats that slow every later op down ~10-100x;
-    - u is computed as 2 sigmoid(2 s z) - 1 (two ops), not by ``torch.tanh``: torch's tanh
-      goes through MKL's vector math, which on AMD CPUs runs a generic path ~3x slower than
-      torch's own vectorised sigmoid (the whole fit 1.5x slower);
+      deltas) become subnormal floats that slow every later op down ~10-100x. torch's tanh
+      runs MKL's vector math, ~3x slower than torch's sigmoid on AMD CPUs, yet u as
+      2 sigmoid(z) - 1 fits worse (its rounding error is absolute, not relative to u;
+      docs/benchmarks.md);
     - the single output unit's weights are folded into the tiny matrices too, so its deltas
       reach the last hidden layer without an outer-product pass;
     - weight gradients (sums over all patterns into tiny matrices) are batched matmuls per
@@ -425,7 +425,6 @@ class RpropTrainer:
     # Per hidden activation: (s, alpha, beta) with u = tanh(s * z) and output h = alpha * u
     # + beta: sigmoid(z) = 0.5 * tanh(z / 2) + 0.5.
     _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
-    _TANH_BY_SIGMOID = True  # False: u by torch.tanh_ (``bench_batched.py --explore``)
 
     def __init__(
         self,
@@ -516,10 +515,7 @@ class RpropTrainer:
         # h_{l-1} = alpha[l] * a[l] + beta[l] is what layer l's weights multiply.
         self.alpha = [1.0] + [self._TANH_FORM[a][1] for a in activations[:-1]]
         self.beta = [0.0] + [self._TANH_FORM[a][2] for a in activations[:-1]]
-        # tanh(s z) = 2 sigmoid(2 s z) - 1: the sigmoid's argument 2 s z comes from the weights
-        pre = 2.0 if self._TANH_BY_SIGMOID else 1.0
-        self.s = [pre * self._TANH_FORM[a][0] for a in activations[:-1]] + [1.0]
-        self._minus_one = torch.tensor(-1.0, dtype=dtype)
+        self.s = [self._TANH_FORM[a][0] for a in activations[:-1]] + [1.0]
 
         shapes = [(sizes[l + 1], sizes[l] + 1) for l in range(n_layers)]
         self._pieces = [self._gradient_pieces(r, c) for r, c in shapes]
@@ -628,12 +624,7 @@ class RpropTrainer:
 
         forward: list[_Op] = []
         for l in range(top):
-            forward.append((torch.bmm, (mx[l], a[l]), {"out": u[l]}))
-            if self._TANH_BY_SIGMOID:  # u = -1 + 2 sigmoid: exactly +-1 where it saturates
-                forward += [(torch.sigmoid_, (u4[l],), {}),
-                            (torch.add, (self._minus_one, u4[l]), {"alpha": 2, "out": u4[l]})]
-            else:
-                forward.append((torch.tanh_, (u4[l],), {}))
+            forward += [(torch.bmm, (mx[l], a[l]), {"out": u[l]}), (torch.tanh_, (u4[l],), {})]
         forward.append((torch.bmm, (mx[top], a[top]), {"out": flat(y4)}))
         if sigmoid_out:
             forward.append((torch.sigmoid_, (y4,), {}))
