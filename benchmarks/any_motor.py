@@ -1,7 +1,7 @@
 """Benchmark: the same recipe on every motor preset and load, over seeds: the motor x load table.
 
 Run: ``.venv/bin/python -m benchmarks.any_motor [--seeds 0:10] [--workers 2] [--out runs/any-motor]
-[--every-load] [--rerun-stale] [--write]``
+[--every-load] [--rerun-stale] [--set FIELD=VALUE ...] [--write]``
 
 Three ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
 transitions, the identification included; pooled: 1.5x that):
@@ -18,7 +18,10 @@ with ``--rerun-stale``, those an older version of the code measured). Prints
 one Markdown table (per motor, load learned on and load evaluated on: the median and worst
 optimality ratio over the seeds, seeds settling every task, transitions); ``--write`` also puts
 it into docs/motors.md, and the rows of each controller on the loads it learned on into
-README.md, between their ``any-motor:begin``/``end`` markers.
+README.md, between their ``any-motor:begin``/``end`` markers. ``--set`` passes a recipe or
+experiment field to every trial (``nfqdrive sweep``'s ``--set``), to measure the whole table
+under another setting (e.g. ``--set ensemble=3 --out runs/any-motor-ensemble3``); such a table
+is printed, never written (the front page shows the defaults).
 """
 
 from __future__ import annotations
@@ -51,8 +54,9 @@ def sweeps(every_load: bool) -> dict[str, list[str]]:
 
 
 def run_sweep(out: Path, settings: list[str], seeds: str, workers: int,
-              rerun_stale: bool = False) -> None:
+              rerun_stale: bool = False, extra: tuple[str, ...] = ()) -> None:
     command = [*NFQDRIVE, "sweep", "--experiment", "motor", "--seeds", seeds, *settings,
+               *(arg for field in extra for arg in ("--set", field)),
                "--workers", str(workers), "--out", str(out),
                *(["--rerun-stale"] if rerun_stale else [])]
     print("$ nfqdrive " + " ".join(command[3:]), flush=True)
@@ -103,13 +107,19 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--every-load", action="store_true")
     parser.add_argument("--rerun-stale", action="store_true",
                         help="measure again the trials other code measured (nfqdrive sweep's)")
+    parser.add_argument("--set", dest="extra", action="append", default=[],
+                        metavar="FIELD=VALUE",
+                        help="a field for every trial (nfqdrive sweep's --set); repeatable")
     parser.add_argument("--write", action="store_true",
                         help="write the table into README.md and docs/motors.md")
     args = parser.parse_args(argv)
+    if args.write and args.extra:
+        parser.error("--write puts the defaults' table on the front page: leave out --set")
     rows: list[dict] = []
     current = experiment_defaults("motor")  # rows made under older defaults stay out
     for name, settings in sweeps(args.every_load).items():
-        run_sweep(args.out / name, settings, args.seeds, args.workers, args.rerun_stale)
+        run_sweep(args.out / name, settings, args.seeds, args.workers, args.rerun_stale,
+                  tuple(args.extra))
         rows += [row for row in read_results(args.out / name) if row.get("defaults") == current]
     lines = table(rows)
     print("\n".join(lines))
