@@ -43,9 +43,6 @@ def test_recipe_round_trips_overrides_and_rejects_unknown_fields(tmp_path):
         recipe.with_overrides({"epsiodes": 3})
     with pytest.raises(ValueError, match="epsilon"):
         recipe.with_overrides({"epsilon": 2.0})
-    for bad in (0, 1.5, True):
-        with pytest.raises(ValueError, match="ensemble"):
-            recipe.with_overrides({"ensemble": bad})
     path = tmp_path / "r.json"
     path.write_text('{"relabel_targets": 2}')
     assert Recipe.load(path).relabel_targets == 2
@@ -93,10 +90,6 @@ def test_streams_are_independent_and_reproducible():
     assert a.exploration.random() != Streams.from_seed(5).exploration.random()
     with pytest.raises(ValueError, match="seed"):
         Streams.from_seed(-1)
-    seeds = Streams.from_seed(4).network_seeds(3)
-    assert seeds[0] == Streams.from_seed(4).network_seed == 4  # one network starts as before
-    assert len(set(seeds)) == 3 and Streams.from_seed(4).network_seeds(3) == seeds
-    assert Streams.from_seed(4).network_seeds(1) == [4]
 
 
 def test_relabelling_keeps_the_dynamics_and_recomputes_error_and_cost():
@@ -239,43 +232,6 @@ def test_average_last_averages_the_newest_q_functions_and_leaves_collection_alon
                                (qs[-1](states) + qs[-2](states)) / 2, rtol=1e-10, atol=1e-12)
 
 
-def _member_block(q, member: int, hidden: int):
-    """Member ``member``'s first-layer weights inside an averaged network (stacked by rows)."""
-    return q.layers[0][0][member * hidden:(member + 1) * hidden]
-
-
-def test_an_ensemble_acts_on_its_mean_and_the_controller_averages_every_network():
-    """Two networks from different starts on the same patterns: each trains as a network of
-    its own would, collection acts on their mean, and the controller averages both networks
-    of each of the last calls."""
-    from nfqdrive.learning.growing_batch import GrowingBatch
-    from nfqdrive.nfq import fit, fit_many
-
-    recipe = TINY.with_overrides({"ensemble": 2, "average_last": 2})
-    run = GrowingBatch(DCMotor(), SpeedTaskConfig(), recipe, seed=2)
-    assert [c.seed for c in run.member_configs] == Streams.from_seed(2).network_seeds(2)
-    assert not np.array_equal(run.starts[0].layers[0][0], run.starts[1].layers[0][0])
-    patterns, warm = run.collect_round()
-    assert len(warm) == 2
-    qs = fit_many(patterns, run.task.action_values, run.member_configs,
-                  recipe.iterations_per_fit, q=warm)
-    alone = fit(patterns, run.task.action_values, run.member_configs[1],
-                recipe.iterations_per_fit, q=warm[1])
-    np.testing.assert_array_equal(qs[1].layers[0][0], alone.layers[0][0])
-    with pytest.raises(ValueError, match="one Q-function per member"):
-        run.refit(qs[:1], 0.0)
-    run.refit(qs, 0.0)
-    states = patterns.states[:100]
-    np.testing.assert_allclose(run.controller.q(states), (qs[0](states) + qs[1](states)) / 2,
-                               rtol=1e-10, atol=1e-12)
-    run.close()
-
-    result = learn(DCMotor(), SpeedTaskConfig(), recipe, seed=2)
-    hidden = TINY.nfq.hidden[0]
-    assert result.snapshots[0][1].layers[0][0].shape[0] == 2 * hidden  # the first call's two
-    assert result.snapshots[-1][1].layers[0][0].shape[0] == 2 * 2 * hidden  # two calls of two
-
-
 def test_the_growing_batch_learns_on_a_plant_that_is_not_a_dc_motor():
     plant = FirstOrderMotor(n_motors=2)
     result = learn(plant, None, TINY, seed=0)
@@ -335,17 +291,6 @@ def test_offline_training_runs_the_recipe_and_is_reproducible(tmp_path):
     with pytest.raises(ValueError, match="iterations"):
         train(made.transitions, task.config, recipe, cycle_time=0.033, target_limit=99.0,
               iterations=0)
-    # an ensemble of two: its first network is the single network's, bit for bit
-    pair = train(made.transitions, task.config, recipe.with_overrides({"ensemble": 2}),
-                 cycle_time=0.033, target_limit=99.0, seed=5)
-    hidden = TINY.nfq.hidden[0]
-    for (_, q_single), (_, q_pair) in zip(a.snapshots, pair.snapshots, strict=True):
-        calls = q_pair.layers[0][0].shape[0] // (2 * hidden)
-        assert calls == q_single.layers[0][0].shape[0] // hidden  # the same calls averaged
-        for call in range(calls):
-            np.testing.assert_array_equal(_member_block(q_pair, 2 * call, hidden),
-                                          _member_block(q_single, call, hidden))
-    assert not np.array_equal(pair.controller.q(states), a.controller.q(states))
 
 
 def test_episode_lengths_fill_the_budget_after_the_identification():
@@ -379,19 +324,6 @@ def test_learn_many_equals_separate_runs():
                 np.testing.assert_allclose(b, b_alone, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="one plant per seed"):
         learn_many([DCMotor()], SpeedTaskConfig(), recipe, [0, 1])
-
-
-def test_learn_many_equals_separate_runs_of_an_ensemble():
-    """Every network of every run's ensemble is a member of the batched pass, and each run
-    gets its own back."""
-    recipe = TINY.with_overrides({"ensemble": 2, "average_last": 1, "episodes": 2})
-    together = learn_many([DCMotor(), DCMotor()], SpeedTaskConfig(), recipe, [0, 3])
-    states = together[0].transitions.states[:100]
-    for seed, result in zip((0, 3), together, strict=True):
-        alone = learn(DCMotor(), SpeedTaskConfig(), recipe, seed=seed)
-        np.testing.assert_array_equal(result.transitions.states, alone.transitions.states)
-        np.testing.assert_allclose(result.controller.q(states), alone.controller.q(states),
-                                   rtol=0, atol=1e-12)
 
 
 def test_collect_then_train_matches_the_growing_batch_on_the_same_budget(tmp_path):

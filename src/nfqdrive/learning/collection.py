@@ -80,15 +80,6 @@ class Streams:
                    np.random.default_rng(exploration), np.random.default_rng(patterns),
                    int(seed))
 
-    def network_seeds(self, count: int) -> list[int]:
-        """Initial-weight seeds of ``count`` networks learned side by side
-        (:attr:`Recipe.ensemble`): the first is :attr:`network_seed`, so one network starts
-        as it always did; network k > 0 takes one drawn from the seed sequence of
-        (:attr:`network_seed`, k)."""
-        return [self.network_seed, *(
-            int(np.random.SeedSequence((self.network_seed, k)).generate_state(1)[0])
-            for k in range(1, int(count)))]
-
 
 def episode_targets(rng: np.random.Generator, episodes: int, n_motors: int,
                     limit: float | np.ndarray, low_share: float = 0.0) -> np.ndarray:

@@ -7,14 +7,12 @@ identification's); start from a random network; every episode
 holds a new random target per motor for ``episode_seconds`` and acts epsilon-greedily; the
 plant runs on between episodes as a real one would; after every ``episodes_per_fit`` episodes
 NFQ runs on all patterns so far (each recorded transition plus its relabelled copies, fixed
-once made) for ``iterations_per_fit`` iterations, warm-started from the last Q-function (with
-``ensemble`` > 1, that many networks side by side, each from its own start, acting on their
-mean). The controller is the average of the last ``average_last`` calls' Q-functions.
+once made) for ``iterations_per_fit`` iterations, warm-started from the last Q-function. The
+controller is the average of the last ``average_last`` calls' Q-functions.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -66,9 +64,8 @@ class GrowingBatch:
 
     Constructing it runs the identification experiment and opens the log; then, until
     ``done``: :meth:`collect_round` drives the next ``episodes_per_fit`` episodes with the
-    current controller and returns the pattern set NFQ fits next and the networks it continues
-    from (one per member of the recipe's ensemble); :meth:`refit` takes the Q-functions NFQ
-    returned. :meth:`result` gives the
+    current controller and returns the pattern set NFQ fits next and the network it continues
+    from; :meth:`refit` takes the Q-function NFQ returned. :meth:`result` gives the
     :class:`LearningResult`; :meth:`close` closes the log (on every exit path).
     """
 
@@ -108,20 +105,13 @@ class GrowingBatch:
         self.lengths = collection.episode_lengths(
             recipe.episodes * recipe.episode_cycles(cycle_time), self.cycles, self.first)
         self.nfq_config = recipe.nfq_config(cycle_time, seed, ident.time_constant)
-        network_seeds = streams.network_seeds(recipe.ensemble)
-        self.member_configs = [dataclasses.replace(self.nfq_config, seed=member)
-                               for member in network_seeds]
-        """The NFQ settings of each network of the ensemble (their seeds differ)."""
         self.limits = ident.target_limits(recipe.target_fraction, plant.n_motors, target_limit)
         """Training targets of each motor lie within +- this, rad/s (n_motors,)."""
         self.targets = collection.episode_targets(streams.targets, len(self.lengths),
                                                   plant.n_motors, self.limits,
                                                   recipe.low_target_share)
-        self.starts = [start_network(self.task, recipe, member,
-                                     ident.input_magnitudes(self.task))
-                       for member in network_seeds]
-        """The random networks learning starts from, one per member of the ensemble."""
-        self.q0 = QFunction.average(self.starts)
+        self.q0 = start_network(self.task, recipe, streams.network_seed,
+                                ident.input_magnitudes(self.task))
         self.controller = NFQController(self.q0, self.task, epsilon=recipe.epsilon,
                                         rng=streams.exploration)
         measured = episodes_lib.transitions(ident.trajectory, self.task)
@@ -139,8 +129,8 @@ class GrowingBatch:
         self.patterns: list[Transitions] = []  # recorded plus relabelled copies, fixed once made
         self.pieces: list[Trajectory] = [ident.trajectory]
         self.snapshots: list[tuple[int, QFunction]] = []
-        self.newest: list[list[QFunction]] = []  # the last calls' networks, call by call
-        self.trained: list[QFunction] | None = None
+        self.newest: list[QFunction] = []
+        self.trained: QFunction | None = None
         self.training_seconds = 0.0
         self.dropped = measured.dropped
         self.episodes_done = 0
@@ -165,10 +155,9 @@ class GrowingBatch:
                                          near_fraction=self.recipe.relabel_near_fraction,
                                          limit=self.limits[made.motor]))
 
-    def collect_round(self) -> tuple[Transitions, list[QFunction]] | None:
+    def collect_round(self) -> tuple[Transitions, QFunction] | None:
         """Drive the next round of episodes; the patterns NFQ fits now (everything so far) and
-        the networks it continues from (one per member of the ensemble, in the order of
-        :attr:`member_configs`), or None when nothing valid has been recorded yet."""
+        the network it continues from, or None when nothing valid has been recorded yet."""
         done, count = self.episodes_done, min(self.recipe.episodes_per_fit,
                                               self.episodes - self.episodes_done)
         offset = self.first + sum(self.lengths[:done])
@@ -186,25 +175,18 @@ class GrowingBatch:
         self._record(made)
         if not self.patterns:
             return None
-        warm = self.trained or [silent_copy(start, self.nfq_config.target_scale)
-                                for start in self.starts]
+        warm = self.trained or silent_copy(self.q0, self.nfq_config.target_scale)
         return Transitions.concatenate(self.patterns), warm
 
-    def refit(self, qs: Sequence[QFunction], seconds: float) -> None:
-        """Take NFQ's new Q-functions, one per member of the ensemble (``seconds`` of training
-        wall time): the next round acts on their mean, and the controller averages them with
-        the previous calls'."""
-        qs = list(qs)
-        if len(qs) != len(self.starts):
-            raise ValueError(f"refit takes one Q-function per member of the ensemble "
-                             f"({len(self.starts)}), got {len(qs)}")
-        self.trained = qs
+    def refit(self, q: QFunction, seconds: float) -> None:
+        """Take NFQ's new Q-function (``seconds`` of training wall time): the next round acts
+        on it, and the controller averages it with the previous calls'."""
+        self.trained = q
         self.training_seconds += seconds
-        self.newest = [*self.newest, qs][-self.recipe.average_last:]
+        self.newest = [*self.newest, q][-self.recipe.average_last:]
         self.snapshots.append((sum(len(r) for r in self.recorded),
-                               QFunction.average([q for call in self.newest for q in call])))
-        self.controller = NFQController(QFunction.average(qs), self.task,
-                                        epsilon=self.recipe.epsilon,
+                               QFunction.average(self.newest)))
+        self.controller = NFQController(q, self.task, epsilon=self.recipe.epsilon,
                                         rng=self.streams.exploration)
 
     def close(self) -> None:
@@ -269,7 +251,7 @@ def learn(
         load_signal: The state's first input when ``task`` is None
             (:attr:`SpeedTaskConfig.load_signal`: ``"current"`` or ``"speed_change"``).
     """
-    from nfqdrive.nfq import fit_many  # PyTorch only when training: the CLI works without it
+    from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
 
     run = GrowingBatch(plant, task, recipe, seed=seed, target_limit=target_limit,
                        log_path=log_path, log_metadata=log_metadata, collector=collector,
@@ -280,9 +262,9 @@ def learn(
             if request is not None:
                 patterns, warm = request
                 clock = time.perf_counter()
-                qs = fit_many(patterns, run.task.action_values, run.member_configs,
-                              recipe.iterations_per_fit, q=warm)
-                run.refit(qs, time.perf_counter() - clock)
+                q = fit(patterns, run.task.action_values, run.nfq_config,
+                        recipe.iterations_per_fit, q=warm)
+                run.refit(q, time.perf_counter() - clock)
             if progress is not None:
                 progress(run.episodes_done, run.episodes)
     finally:
@@ -299,9 +281,8 @@ def learn_many(
     """:func:`learn` for several runs (one plant and seed each, in-process), in lockstep:
     every round, each run collects with its own controller, then the runs' NFQ calls go to
     :func:`nfqdrive.nfq.fit_many` together (runs whose pattern sets have the same size share
-    one batched pass, every network of each run's ensemble a member of it). Each result
-    equals ``learn(plants[k], task, recipe, seed=seeds[k])``; a run's training time is its
-    share of the batched passes' wall time."""
+    one batched pass). Each result equals ``learn(plants[k], task, recipe, seed=seeds[k])``;
+    a run's training time is its share of the batched passes' wall time."""
     from nfqdrive.nfq import fit_many
 
     if len(plants) != len(seeds) or not plants:
@@ -317,13 +298,10 @@ def learn_many(
                 sizes.setdefault(len(request[0]), []).append(k)
         for members in sizes.values():
             clock = time.perf_counter()
-            qs = fit_many([requests[k][0] for k in members for _ in runs[k].member_configs],
-                          runs[members[0]].task.action_values,
-                          [config for k in members for config in runs[k].member_configs],
-                          recipe.iterations_per_fit,
-                          q=[warm for k in members for warm in requests[k][1]])
+            qs = fit_many([requests[k][0] for k in members], runs[members[0]].task.action_values,
+                          [runs[k].nfq_config for k in members], recipe.iterations_per_fit,
+                          q=[requests[k][1] for k in members])
             share = (time.perf_counter() - clock) / len(members)
-            for k in members:
-                own, qs = qs[:recipe.ensemble], qs[recipe.ensemble:]
-                runs[k].refit(own, share)
+            for k, q in zip(members, qs, strict=True):
+                runs[k].refit(q, share)
     return [run.result() for run in runs]

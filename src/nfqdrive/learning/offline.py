@@ -5,13 +5,11 @@ recipe's task and joined by its relabelled copies; NFQ then runs ``offline_itera
 iterations in calls of ``iterations_per_fit``, warm-started from a random network whose input
 scaling follows the log's identification (else the data, by the identification's rule:
 :func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose output starts silent, as the
-growing batch's does (``ensemble`` such networks side by side, each from its own start); the
-controller averages the last ``average_last`` calls' Q-functions.
+growing batch's does; the controller averages the last ``average_last`` calls' Q-functions.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,7 +133,7 @@ def train(
             longer: :meth:`Recipe.horizon`); 0: the recipe's ``discount_horizon``.
         progress: Called as ``progress(iterations_done, iterations)`` after every call.
     """
-    from nfqdrive.nfq import fit_many  # PyTorch only when training: the CLI works without it
+    from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
 
     total = recipe.offline_iterations if iterations is None else int(iterations)
     if total < 1:
@@ -151,26 +149,24 @@ def train(
     patterns = relabel(transitions, learning_task, recipe.relabel_targets, streams.patterns,
                        near_fraction=recipe.relabel_near_fraction, limit=target_limit)
     config = recipe.nfq_config(cycle_time, seed, time_constant)
-    network_seeds = streams.network_seeds(recipe.ensemble)
-    member_configs = [dataclasses.replace(config, seed=member) for member in network_seeds]
     magnitudes = (data_magnitudes(transitions) if input_magnitudes is None
                   else np.asarray(input_magnitudes, dtype=float))
     # as in the growing batch, the first targets bootstrap from ~0, not from the random
     # network's arbitrary outputs (~0.5, a bias that 30 iterations do not wash out)
-    qs = [silent_copy(start_network(learning_task, recipe, member, magnitudes),
-                      config.target_scale) for member in network_seeds]
-    newest: list[list[QFunction]] = []  # the last calls' networks, call by call
+    q = silent_copy(start_network(learning_task, recipe, streams.network_seed, magnitudes),
+                    config.target_scale)
+    newest: list[QFunction] = []
     snapshots: list[tuple[int, QFunction]] = []
     seconds = 0.0
     done = 0
     while done < total:
         step = min(recipe.iterations_per_fit, total - done)
         clock = time.perf_counter()
-        qs = fit_many(patterns, learning_task.action_values, member_configs, step, q=qs)
+        q = fit(patterns, learning_task.action_values, config, step, q=q)
         seconds += time.perf_counter() - clock
         done += step
-        newest = [*newest, qs][-recipe.average_last:]
-        snapshots.append((done, QFunction.average([q for call in newest for q in call])))
+        newest = [*newest, q][-recipe.average_last:]
+        snapshots.append((done, QFunction.average(newest)))
         if progress is not None:
             progress(done, total)
     return TrainingResult(NFQController(snapshots[-1][1], learning_task), len(patterns),

@@ -74,12 +74,6 @@ class Recipe:
     """The controller averages the Q-functions of the last this many NFQ calls
     (:meth:`~nfqdrive.nfq.QFunction.average`: one network, this many times as wide);
     collection acts on the newest. 1 = the newest alone (the paper)."""
-    ensemble: int = 1
-    """Networks learned side by side on the same pattern sets, each from its own initial
-    weights (every NFQ call trains them in one batched pass, so training takes about this many
-    times as long): collection acts on their mean Q, the controller averages every network of
-    the last :attr:`average_last` calls. Their fit errors are independent, so the mean's is
-    smaller where the actions' values lie close together. 1 = one network (the paper)."""
     discount_horizon: float = PAPER_CYCLE_TIME / -math.log(0.95)
     """Time constant of the discount, s: gamma per cycle = exp(-cycle_time / this), which is
     the paper's 0.95 at 33 ms (0.643 s); a slow drive's is longer
@@ -103,7 +97,7 @@ class Recipe:
 
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_fit", "iterations_per_fit",
-                     "offline_iterations", "average_last", "ensemble"):
+                     "offline_iterations", "average_last"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"Recipe.{name} must be an int >= 1, got {value!r}")
