@@ -25,6 +25,7 @@ from nfqdrive.trials import (
     read_results,
     run_trials,
     stale,
+    summary_plot,
     summary_table,
     write_results,
 )
@@ -117,6 +118,30 @@ def test_the_summary_table_gives_each_setting_only_the_loads_it_was_evaluated_on
              "settled_fraction.nominal": 0.5}]
     assert summary_table(rows)[2:] == ['| motor="a" | air | 1 | 1.50 | 1.50 | 1 of 1 |',
                                        '| motor="b" | nominal | 1 | 2.00 | 2.00 | 0 of 1 |']
+
+
+def test_the_summary_plot_labels_its_columns_below_the_axis_and_marks_the_bound(tmp_path,
+                                                                              monkeypatch):
+    import nfqdrive.evaluation.figures as figures_module
+
+    drawn = {}
+    real_save = figures_module.save
+
+    def keep(plt, fig, path):
+        drawn["fig"] = fig
+        return real_save(plt, fig, path)
+
+    monkeypatch.setattr(figures_module, "save", keep)
+    rows = [{"status": "ok", "set.epsilon": e, "optimality_ratio.air": r}
+            for e, r in (("0.1", 1.0), ("0.1", 1.2), ("0.3", 2.5))]
+    assert summary_plot(rows, tmp_path / "s.png") == tmp_path / "s.png"
+    ax = drawn["fig"].axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["air\nepsilon=0.1",
+                                                            "air\nepsilon=0.3"]
+    assert not ax.texts  # nothing written over the dots, which crowd at ratio 1
+    assert [line.get_ydata()[0] for line in ax.get_lines() if line.get_linestyle() == ":"] \
+        == [1.0]
+    assert summary_plot([{"status": "ok", "set.epsilon": "0.1"}], tmp_path / "t.png") is None
 
 
 def test_two_local_workers_and_ray_give_the_same_table(tmp_path):

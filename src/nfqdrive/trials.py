@@ -22,6 +22,7 @@ import importlib
 import itertools
 import json
 import os
+import textwrap
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -337,26 +338,38 @@ def _run_ray(todo: list[Trial], finished: Callable, address: str | None, workers
 def summary_plot(rows: list[dict[str, Any]], path: Path, figure: str = "optimality_ratio"
                  ) -> Path | None:
     """Each finished trial's ``figure`` columns (e.g. ``optimality_ratio.air``) per setting, one
-    dot per seed, to ``path`` (PNG); None if no row has such a figure."""
+    dot per seed, to ``path`` (PNG); None if no row has such a figure. Each column of dots is
+    labelled below the axis (load, then setting), clear of the dots; an optimality ratio's
+    plot marks the bound, ratio 1, with a dotted line."""
+    from matplotlib.ticker import FuncFormatter
+
     from nfqdrive.evaluation.figures import pyplot, save
 
     done = [r for r in rows if r.get("status") == "ok"]
     columns = sorted({k for r in done for k in r if k.startswith(f"{figure}.")})
     if not columns:
         return None
-    settings = sorted({json.dumps({k: v for k, v in r.items() if k.startswith("set.")},
-                                  sort_keys=True) for r in done})
+    settings = sorted({_setting(r) for r in done})
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(columns) * len(settings)), 4))
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(columns) * len(settings)), 4.5))
+    labels = []
     for i, (column, setting) in enumerate(itertools.product(columns, settings)):
-        values = [r[column] for r in done if r.get(column) is not None and json.dumps(
-            {k: v for k, v in r.items() if k.startswith("set.")}, sort_keys=True) == setting]
+        values = [r[column] for r in done if r.get(column) is not None
+                  and _setting(r) == setting]
         ax.plot([i] * len(values), values, "o", alpha=0.6)
-        ax.text(i, 0.02, f"{column.split('.', 1)[1]}\n{_short(setting)}", ha="center",
-                va="bottom", fontsize=7, transform=ax.get_xaxis_transform())
+        wrapped = textwrap.fill(_short(setting), 28, break_long_words=False,
+                                break_on_hyphens=False)
+        labels.append(f"{column.split('.', 1)[1]}\n{wrapped}")
+    if figure == "optimality_ratio":
+        ax.axhline(1.0, color="0.5", lw=0.8, ls=":", label="the bound (ratio 1)")
+        ax.legend(loc="upper right", fontsize=8)
     ax.set_yscale("log")
+    plain = FuncFormatter(lambda value, _: f"{value:g}")
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
     ax.set_ylabel(f"{figure} (one dot per seed)")
-    ax.set_xticks([])
+    ax.set_xticks(range(len(labels)), labels, fontsize=7)
+    ax.set_xlim(-0.5, len(labels) - 0.5)
     return save(plt, fig, path)
 
 
