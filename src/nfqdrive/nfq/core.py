@@ -387,7 +387,7 @@ class RpropTrainer:
       (``_effective_weights``). u saturates to exactly +-1, where sigmoid's outputs (and
       deltas) become subnormal floats that slow every later op down ~10-100x. torch's tanh
       runs MKL's vector math, ~3x slower than torch's sigmoid on AMD CPUs, yet u as
-      2 sigmoid(z) - 1 fits worse (its rounding error is absolute, not relative to u;
+      2 sigmoid(2 s z) - 1 fits worse (its rounding error is absolute, not relative to u;
       docs/benchmarks.md);
     - the single output unit's weights are folded into the tiny matrices too, so its deltas
       reach the last hidden layer without an outer-product pass;
