@@ -3,7 +3,7 @@
 Run: ``.venv/bin/python -m benchmarks.any_motor [--seeds 0:10] [--workers 2] [--out runs/any-motor]
 [--every-load] [--rerun-stale] [--set FIELD=VALUE ...] [--write]``
 
-Three ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
+Four ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
 transitions, the identification included; pooled: 1.5x that):
 
 1. every preset but the Tribot's, learned and evaluated on its ``nominal`` load
@@ -11,7 +11,8 @@ transitions, the identification included; pooled: 1.5x that):
 2. the Tribot's drive learned on each of ``air``, ``floor``, ``heavy``, evaluated on all three
    (the off-diagonal cells: a controller used on a load it never saw);
 3. the Tribot's drive learned on the three loads pooled, evaluated on each and on the held-out
-   load between floor and heavy.
+   load between floor and heavy;
+4. the Tribot's drive on its free wheel with half the budget (30 episodes: 3 000 transitions).
 
 Each sweep resumes from its folder under ``--out``, so a rerun only runs missing trials (and,
 with ``--rerun-stale``, those an older version of the code measured). Prints
@@ -39,6 +40,8 @@ from nfqdrive.trials import read_results, seed_figures
 
 NFQDRIVE = [sys.executable, "-m", "nfqdrive.cli"]
 TRIBOT = "tribot-re35"
+#: Episodes of the half-budget row (the recipe's 60 make 6 000 transitions).
+HALF_BUDGET = 30
 
 
 def sweeps(every_load: bool) -> dict[str, list[str]]:
@@ -50,7 +53,9 @@ def sweeps(every_load: bool) -> dict[str, list[str]]:
                 "--set", 'eval_loads=["nominal"]'])
     return {"presets-every-load" if every_load else "presets-nominal": presets,
             "tribot": ["--set", f"motor={TRIBOT}", "--grid", "loads=air,floor,heavy"],
-            "tribot-pooled": ["--set", f"motor={TRIBOT}", "--set", "loads=air+floor+heavy"]}
+            "tribot-pooled": ["--set", f"motor={TRIBOT}", "--set", "loads=air+floor+heavy"],
+            "tribot-half-budget": ["--set", f"motor={TRIBOT}", "--set", "loads=air", "--set",
+                                   'eval_loads=["air"]', "--set", f"episodes={HALF_BUDGET}"]}
 
 
 def run_sweep(out: Path, settings: list[str], seeds: str, workers: int,
@@ -64,22 +69,23 @@ def run_sweep(out: Path, settings: list[str], seeds: str, workers: int,
 
 
 def table(rows: list[dict]) -> list[str]:
-    """Per (motor, loads learned on, load evaluated on) over the finished seeds."""
-    groups: dict[tuple[str, str], list[dict]] = {}
+    """Per (motor, loads learned on, budget, load evaluated on) over the finished seeds."""
+    groups: dict[tuple[str, str, int], list[dict]] = {}
     for row in rows:
         if row.get("status") != "ok":
             continue
         motor = json.loads(row.get("set.motor", json.dumps(TRIBOT)))
         learned = json.loads(row["set.loads"])
         learned = "+".join(learned) if isinstance(learned, list) else learned
-        groups.setdefault((motor, learned), []).append(row)
+        episodes = int(json.loads(row.get("set.episodes", "0")))  # 0: the recipe's
+        groups.setdefault((motor, learned, episodes), []).append(row)
     lines = ["| motor | learned on | evaluated on | seeds | median ratio | worst ratio | "
              "seeds settling every task | transitions |", "|---|---|---|---|---|---|---|---|"]
     def order(item: tuple) -> tuple:
-        (motor, learned), _ = item
-        return motor != TRIBOT, motor, "+" in learned, learned
+        (motor, learned, episodes), _ = item
+        return motor != TRIBOT, motor, "+" in learned, episodes != 0, learned, -episodes
 
-    for (motor, learned), group in sorted(groups.items(), key=order):
+    for (motor, learned, _), group in sorted(groups.items(), key=order):
         loads = [k.split(".", 1)[1] for k in group[0] if k.startswith("optimality_ratio.")]
         for load in sorted(loads, key=lambda name: (name != learned, name)):
             median, worst, settled = seed_figures(group, load)
