@@ -21,7 +21,7 @@ optimality ratio over the seeds, seeds settling every task, transitions); ``--wr
 it into docs/motors.md, and the rows of each controller on the loads it learned on into
 README.md, between their ``any-motor:begin``/``end`` markers. ``--set`` passes a recipe or
 experiment field to every trial (``nfqdrive sweep``'s ``--set``), to measure the whole table
-under another setting (e.g. ``--set iterations=120 --out runs/any-motor-iterations120``);
+under another setting (e.g. ``--set iterations_per_fit=4 --out runs/any-motor-iterations4``);
 such a table is printed, never written (the front page shows the defaults).
 """
 

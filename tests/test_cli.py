@@ -41,8 +41,7 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
 
     runner = CliRunner()
     config = tmp_path / "recipe.json"
-    config.write_text('{"episodes": 2, "iterations": 2, "relabel_targets": 1, '
-                      '"nfq": {"hidden": [6, 5], '
+    config.write_text('{"episodes": 2, "relabel_targets": 1, "nfq": {"hidden": [6, 5], '
                       '"epochs": 10}}')
     pooled = ["--plant", "sim", "--motors", "3", "--load", "air,floor,heavy"]
     result = runner.invoke(app, ["learn", *pooled, "--out", str(tmp_path / "run"),
@@ -84,8 +83,7 @@ def test_learn_on_a_simulated_preset_gives_the_controller_nfqdrive_motor_gives(t
     from nfqdrive.learning import Recipe, learn
     from nfqdrive.plants.dc_motor import DCMotor
 
-    overrides = {"episodes": 4, "iterations": 4, "relabel_targets": 1,
-                 "nfq": {"hidden": [6, 5], "epochs": 10}}
+    overrides = {"episodes": 4, "relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}
     config = tmp_path / "recipe.json"
     config.write_text(json.dumps(overrides))
     result = CliRunner().invoke(app, ["learn", "--plant", "sim", "--motor", "maxon-re25-gp26",
@@ -117,7 +115,7 @@ def test_pooled_learn_on_the_simulator_gives_nfqdrive_motors_controller_at_its_b
     from nfqdrive.learning import Recipe, learn
     from nfqdrive.plants.dc_motor import DCMotor
 
-    tiny = {"relabel_targets": 1, "iterations": 4, "nfq": {"hidden": [6, 5], "epochs": 10}}
+    tiny = {"relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}
     s = setup(MotorExperimentConfig(recipe=Recipe().with_overrides({**tiny, "episodes": 6}),
                                     loads=("air", "floor", "heavy"), seed=1, curve_seeds=0))
     assert s.recipe.episodes == 3  # 6 x 1.5 / 3
@@ -194,8 +192,7 @@ def test_learn_train_run_on_your_own_plant_class(tmp_path):
     runner = CliRunner()
     plant = 'user_plants:FirstOrderMotor:{"n_motors": 2}'
     config = tmp_path / "recipe.json"
-    config.write_text('{"episodes": 2, "iterations": 2, "relabel_targets": 1, '
-                      '"nfq": {"hidden": [6, 5], '
+    config.write_text('{"episodes": 2, "relabel_targets": 1, "nfq": {"hidden": [6, 5], '
                       '"epochs": 10}}')
     out = tmp_path / "mine"
     result = runner.invoke(app, ["learn", "--plant", plant, "--out", str(out), "--config",

@@ -452,8 +452,7 @@ def test_quiet_still_prints_a_plant_error(files, command, tmp_path):
 
 def test_learn_stops_at_a_failed_round_and_keeps_what_it_made(tmp_path):
     config = tmp_path / "recipe.json"
-    config.write_text('{"episodes": 4, "iterations": 4, "relabel_targets": 0, '
-                      '"nfq": {"hidden": [4], '
+    config.write_text('{"episodes": 4, "relabel_targets": 0, "nfq": {"hidden": [4], '
                       '"epochs": 2}}')
     out = tmp_path / "learned"
     result = invoke("learn", "--out", out, "--paced", "--speed-limit", "0.5", "--config",

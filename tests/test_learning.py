@@ -23,14 +23,13 @@ from nfqdrive.learning.collection import (
     log_sink,
     open_log,
 )
-from nfqdrive.learning.growing_batch import GrowingBatch, learn_many
+from nfqdrive.learning.growing_batch import learn_many
 from nfqdrive.learning.patterns import relabel, spread_equivalent_actions, start_network
 from nfqdrive.nfq import NFQConfig, Transitions
 from nfqdrive.plants.dc_motor import DCMotor
 from user_plants import FirstOrderMotor
 
-TINY = Recipe(episodes=4, iterations=4, relabel_targets=1,
-              nfq=NFQConfig(hidden=(6, 5), epochs=20))
+TINY = Recipe(episodes=4, relabel_targets=1, nfq=NFQConfig(hidden=(6, 5), epochs=20))
 AIR_REACH = motor_bench("air", n_tasks=1).reachable_speed
 
 
@@ -147,10 +146,10 @@ def test_a_step_into_a_limit_of_u_is_spread_over_the_actions_that_reach_it():
 
 def test_motors_under_different_loads_train_within_their_own_reach(tmp_path):
     from nfqdrive.evaluation.tasks import SteadyStateMap
+    from nfqdrive.learning.growing_batch import GrowingBatch
 
     plant = DCMotor(n_motors=2, load=["air", "heavy"])
-    recipe = Recipe(episodes=40, iterations=40, relabel_targets=2,
-                    nfq=NFQConfig(hidden=(6, 5), epochs=5))
+    recipe = Recipe(episodes=40, relabel_targets=2, nfq=NFQConfig(hidden=(6, 5), epochs=5))
     run = GrowingBatch(plant, None, recipe, seed=1, log_path=tmp_path / "log.parquet")
     run.close()
     reach = [SteadyStateMap(m).reachable_speed for m in plant.drive_models()]
@@ -196,8 +195,7 @@ def test_low_targets_lie_within_a_fifth_of_the_range():
 
 
 def test_a_short_growing_batch_beats_the_untrained_network(tmp_path):
-    recipe = Recipe(episodes=8, iterations=8, relabel_targets=4,
-                    nfq=NFQConfig(hidden=(10, 10), epochs=300),
+    recipe = Recipe(episodes=8, relabel_targets=4, nfq=NFQConfig(hidden=(10, 10), epochs=300),
                     average_last=1)
     task = SpeedTaskConfig()
     result = learn(DCMotor(), task, recipe, seed=2, log_path=tmp_path / "log.parquet",
@@ -249,7 +247,7 @@ def test_the_first_collection_round_is_what_collect_gives_for_the_same_controlle
     alike: with the untrained network as the policy, the first round's transitions (the
     identification and the two episodes completing the first two of the budget) are
     identical."""
-    recipe = Recipe(episodes=3, episodes_per_fit=2, iterations=4, relabel_targets=0,
+    recipe = Recipe(episodes=3, episodes_per_fit=2, relabel_targets=0,
                     nfq=NFQConfig(hidden=(6, 5), epochs=2))
     result = learn(DCMotor(), SpeedTaskConfig(), recipe, seed=3)
     start = NFQController(start_network(result.controller.task, recipe, 3,
@@ -331,7 +329,7 @@ def test_learn_many_equals_separate_runs():
 def test_collect_then_train_matches_the_growing_batch_on_the_same_budget(tmp_path):
     """The user's offline path (collect with the default steering policy, then train, both on
     the command line) against learn() with the same recipe, budget and seed, on one bench."""
-    recipe = Recipe(episodes=12, iterations=12, relabel_targets=4, average_last=2,
+    recipe = Recipe(episodes=12, relabel_targets=4, average_last=2,
                     nfq=NFQConfig(hidden=(10, 10), epochs=150))
     config = tmp_path / "recipe.json"
     recipe.save(config)
@@ -393,35 +391,3 @@ def test_offline_training_starts_silent_as_the_growing_batch_does():
                   seed=2, iterations=1)
     q = first.controller.q(made.transitions.states)
     assert np.abs(q).max() < 0.1, np.abs(q).max()
-
-
-def test_a_run_spreads_its_nfq_iterations_evenly_over_its_calls():
-    recipe = Recipe(iterations=60)
-    for calls, sizes in ((30, {2}), (15, {4}), (29, {2, 3}), (24, {2, 3})):
-        done, per_call = 0, []
-        for call in range(calls):
-            per_call.append(recipe.call_iterations(call, calls, done))
-            done += per_call[-1]
-        assert done == 60 and set(per_call) == sizes
-    assert recipe.call_iterations(1, 30, 0) == 4  # a call that could not run passes its share on
-    with pytest.raises(ValueError, match="outside"):
-        recipe.call_iterations(30, 30, 60)
-    assert recipe.offline_call_iterations() == 2
-    assert Recipe(episodes=30).offline_call_iterations() == 4
-    with pytest.raises(ValueError, match="replaced by `iterations`"):
-        recipe.with_overrides({"iterations_per_fit": 4})
-
-
-def test_a_growing_batch_runs_the_recipes_iterations_in_all():
-    from nfqdrive.nfq import fit
-
-    recipe = Recipe(episodes=6, iterations=9, relabel_targets=0,
-                    nfq=NFQConfig(hidden=(4,), epochs=2))
-    run = GrowingBatch(DCMotor(), None, recipe, seed=0)
-    per_call = []
-    while not run.done:
-        patterns, warm, iterations = run.collect_round()
-        per_call.append(iterations)
-        run.refit(fit(patterns, run.task.action_values, run.nfq_config, iterations, q=warm), 0.0,
-                  iterations)
-    assert run.calls == 3 and per_call == [3, 3, 3] and run.iterations_done == 9

@@ -13,8 +13,7 @@ from nfqdrive.learning import Recipe
 
 def test_motor_command_writes_report_metrics_figures_controller_and_log(tmp_path):
     config = tmp_path / "recipe.json"
-    config.write_text(json.dumps({"episodes": 4, "iterations": 4, "relabel_targets": 1,
-                                  "average_last": 2,
+    config.write_text(json.dumps({"episodes": 4, "relabel_targets": 1, "average_last": 2,
                                   "relabel_near_fraction": 0.25, "inband_cost": 0.5,
                                   "nfq": {"epochs": 20, "hidden": [6, 5]}}))
     out = tmp_path / "motor"
@@ -67,7 +66,7 @@ def test_a_short_run_on_another_preset_beats_the_untrained_network(tmp_path):
     from nfqdrive.nfq import NFQConfig
 
     # 20 episodes: at 12 the outcome is a draw over seeds (1.4 to 14 against 21.6 untrained)
-    recipe = Recipe(episodes=20, iterations=20, relabel_targets=4, average_last=1,
+    recipe = Recipe(episodes=20, relabel_targets=4, average_last=1,
                     nfq=NFQConfig(hidden=(10, 10), epochs=300))
     config = MotorExperimentConfig(recipe=recipe, motor="faulhaber-2342-24cr",
                                    loads=("nominal",), eval_tasks=8, curve_seeds=0)
@@ -86,8 +85,7 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
     from nfqdrive.experiments.motor import MotorExperimentConfig, setup
     from nfqdrive.nfq import NFQConfig
 
-    recipe = Recipe(episodes=6, iterations=4, relabel_targets=1,
-                    nfq=NFQConfig(hidden=(6, 5), epochs=10))
+    recipe = Recipe(episodes=6, relabel_targets=1, nfq=NFQConfig(hidden=(6, 5), epochs=10))
     config = MotorExperimentConfig(recipe=recipe, loads=("air", "floor", "heavy"),
                                    eval_tasks=3, curve_seeds=0)
     s = setup(config)
@@ -111,7 +109,7 @@ def test_the_learning_curve_seeds_learned_in_a_second_process_equal_their_own_ru
     from nfqdrive.experiments.motor import MotorExperimentConfig, curve_scores
     from nfqdrive.nfq import NFQConfig
 
-    recipe = Recipe(episodes=4, iterations=4, relabel_targets=1, average_last=2,
+    recipe = Recipe(episodes=4, relabel_targets=1, average_last=2,
                     nfq=NFQConfig(hidden=(6, 5), epochs=20))
     config = MotorExperimentConfig(recipe=recipe, eval_tasks=2, curve_seeds=3,
                                    eval_loads=("air",))

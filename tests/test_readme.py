@@ -36,8 +36,7 @@ def test_plant_snippet_defines_a_plant():
 
 
 def test_learning_snippet_runs(monkeypatch, capsys):
-    tiny = learning.Recipe(episodes=4, iterations=4, relabel_targets=1,
-                           nfq=NFQConfig(hidden=(6, 5), epochs=10))
+    tiny = learning.Recipe(episodes=4, relabel_targets=1, nfq=NFQConfig(hidden=(6, 5), epochs=10))
     monkeypatch.setattr(learning, "Recipe", lambda: tiny)
     real_bench = evaluate.motor_bench
     monkeypatch.setattr(evaluate, "motor_bench",

@@ -9,8 +9,7 @@ from nfqdrive.learning import Recipe
 from nfqdrive.nfq import NFQConfig
 from test_robot_experiment import TINY as TINY_ROBOT
 
-TINY_RECIPE = Recipe(episodes=2, iterations=2, relabel_targets=1,
-                     nfq=NFQConfig(hidden=(6, 5), epochs=10))
+TINY_RECIPE = Recipe(episodes=2, relabel_targets=1, nfq=NFQConfig(hidden=(6, 5), epochs=10))
 
 
 def test_reproduce_writes_every_part_and_a_claims_table(tmp_path):

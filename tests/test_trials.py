@@ -31,7 +31,7 @@ from nfqdrive.trials import (
 )
 
 MOTOR = "nfqdrive.experiments.motor:trial"
-TINY = {"episodes": 2, "iterations": 2, "relabel_targets": 0, "average_last": 1,
+TINY = {"episodes": 2, "relabel_targets": 0, "average_last": 1,
         "nfq.hidden": [4], "nfq.epochs": 3, "eval_loads": ["air"], "eval_tasks": 2}
 
 

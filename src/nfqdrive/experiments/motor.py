@@ -277,10 +277,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
         f"band {s.task.band:g} rad/s.", "",
         f"Learned from scratch on load `{metrics['trained_on']}` (seed {config.seed}) by the "
         f"growing batch: {r.episodes} episodes of {r.episode_seconds:g} s, epsilon = "
-        f"{r.epsilon}, NFQ after every {r.episodes_per_fit} episodes ({r.iterations} "
-        f"iterations of {r.nfq.epochs} Rprop epochs in all, spread over the calls); "
-        f"{r.relabel_targets} relabelled targets per transition "
-        f"({r.relabel_near_fraction:.0%} near the recorded speed).", "",
+        f"{r.epsilon}, NFQ ({r.iterations_per_fit} iterations of {r.nfq.epochs} Rprop epochs) "
+        f"after every {r.episodes_per_fit} episodes; {r.relabel_targets} relabelled targets per "
+        f"transition ({r.relabel_near_fraction:.0%} near the recorded speed).", "",
         "- network: " + "-".join(str(n) for n in (5, *r.nfq.hidden, 1)) + " sigmoid over ("
         + ", ".join((*s.task.state_names, "dU)")) + (f", the controller averaging the last "
         f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else ""),

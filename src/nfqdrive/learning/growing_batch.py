@@ -7,8 +7,8 @@ identification's); start from a random network; every episode
 holds a new random target per motor for ``episode_seconds`` and acts epsilon-greedily; the
 plant runs on between episodes as a real one would; after every ``episodes_per_fit`` episodes
 NFQ runs on all patterns so far (each recorded transition plus its relabelled copies, fixed
-once made), warm-started from the last Q-function, the run's ``iterations`` spread evenly over
-its calls. The controller is the average of the last ``average_last`` calls' Q-functions.
+once made) for ``iterations_per_fit`` iterations, warm-started from the last Q-function. The
+controller is the average of the last ``average_last`` calls' Q-functions.
 """
 
 from __future__ import annotations
@@ -132,7 +132,6 @@ class GrowingBatch:
         self.newest: list[QFunction] = []
         self.trained: QFunction | None = None
         self.training_seconds = 0.0
-        self.iterations_done = 0
         self.dropped = measured.dropped
         self.episodes_done = 0
         self._record(measured)
@@ -156,15 +155,9 @@ class GrowingBatch:
                                          near_fraction=self.recipe.relabel_near_fraction,
                                          limit=self.limits[made.motor]))
 
-    @property
-    def calls(self) -> int:
-        """NFQ calls the run makes: one per round of ``episodes_per_fit`` episodes."""
-        return -(-self.episodes // self.recipe.episodes_per_fit)
-
-    def collect_round(self) -> tuple[Transitions, QFunction, int] | None:
-        """Drive the next round of episodes; the patterns NFQ fits now (everything so far), the
-        network it continues from and the NFQ iterations to run
-        (:meth:`Recipe.call_iterations`), or None when nothing valid has been recorded yet."""
+    def collect_round(self) -> tuple[Transitions, QFunction] | None:
+        """Drive the next round of episodes; the patterns NFQ fits now (everything so far) and
+        the network it continues from, or None when nothing valid has been recorded yet."""
         done, count = self.episodes_done, min(self.recipe.episodes_per_fit,
                                               self.episodes - self.episodes_done)
         offset = self.first + sum(self.lengths[:done])
@@ -183,16 +176,12 @@ class GrowingBatch:
         if not self.patterns:
             return None
         warm = self.trained or silent_copy(self.q0, self.nfq_config.target_scale)
-        call = -(-self.episodes_done // self.recipe.episodes_per_fit) - 1
-        iterations = self.recipe.call_iterations(call, self.calls, self.iterations_done)
-        return Transitions.concatenate(self.patterns), warm, iterations
+        return Transitions.concatenate(self.patterns), warm
 
-    def refit(self, q: QFunction, seconds: float, iterations: int) -> None:
-        """Take NFQ's new Q-function (``iterations`` iterations in ``seconds`` of training wall
-        time): the next round acts on it, and the controller averages it with the previous
-        calls'."""
+    def refit(self, q: QFunction, seconds: float) -> None:
+        """Take NFQ's new Q-function (``seconds`` of training wall time): the next round acts
+        on it, and the controller averages it with the previous calls'."""
         self.trained = q
-        self.iterations_done += iterations
         self.training_seconds += seconds
         self.newest = [*self.newest, q][-self.recipe.average_last:]
         self.snapshots.append((sum(len(r) for r in self.recorded),
@@ -271,10 +260,11 @@ def learn(
         while not run.done:
             request = run.collect_round()
             if request is not None:
-                patterns, warm, iterations = request
+                patterns, warm = request
                 clock = time.perf_counter()
-                q = fit(patterns, run.task.action_values, run.nfq_config, iterations, q=warm)
-                run.refit(q, time.perf_counter() - clock, iterations)
+                q = fit(patterns, run.task.action_values, run.nfq_config,
+                        recipe.iterations_per_fit, q=warm)
+                run.refit(q, time.perf_counter() - clock)
             if progress is not None:
                 progress(run.episodes_done, run.episodes)
     finally:
@@ -290,10 +280,9 @@ def learn_many(
 ) -> list[LearningResult]:
     """:func:`learn` for several runs (one plant and seed each, in-process), in lockstep:
     every round, each run collects with its own controller, then the runs' NFQ calls go to
-    :func:`nfqdrive.nfq.fit_many` together (runs whose pattern sets have the same size and
-    whose calls the same number of iterations share one batched pass). Each result equals
-    ``learn(plants[k], task, recipe, seed=seeds[k])``; a run's training time is its share of
-    the batched passes' wall time."""
+    :func:`nfqdrive.nfq.fit_many` together (runs whose pattern sets have the same size share
+    one batched pass). Each result equals ``learn(plants[k], task, recipe, seed=seeds[k])``;
+    a run's training time is its share of the batched passes' wall time."""
     from nfqdrive.nfq import fit_many
 
     if len(plants) != len(seeds) or not plants:
@@ -303,16 +292,16 @@ def learn_many(
             for plant, seed in zip(plants, seeds, strict=True)]
     while not all(run.done for run in runs):
         requests = {k: run.collect_round() for k, run in enumerate(runs) if not run.done}
-        groups: dict[tuple[int, int], list[int]] = {}
+        sizes: dict[int, list[int]] = {}
         for k, request in requests.items():
             if request is not None:
-                groups.setdefault((len(request[0]), request[2]), []).append(k)
-        for (_, iterations), members in groups.items():
+                sizes.setdefault(len(request[0]), []).append(k)
+        for members in sizes.values():
             clock = time.perf_counter()
             qs = fit_many([requests[k][0] for k in members], runs[members[0]].task.action_values,
-                          [runs[k].nfq_config for k in members], iterations,
+                          [runs[k].nfq_config for k in members], recipe.iterations_per_fit,
                           q=[requests[k][1] for k in members])
             share = (time.perf_counter() - clock) / len(members)
             for k, q in zip(members, qs, strict=True):
-                runs[k].refit(q, share, iterations)
+                runs[k].refit(q, share)
     return [run.result() for run in runs]

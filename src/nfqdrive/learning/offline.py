@@ -2,11 +2,10 @@
 
 The recipe applies as in the growing batch: every recorded transition is re-costed under the
 recipe's task and joined by its relabelled copies; NFQ then runs ``offline_iterations``
-iterations in calls of the growing batch's size on the recipe's budget (2), warm-started
-from a random network whose input scaling follows the log's identification (else the data,
-by the identification's rule: :func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose
-output starts silent, as the growing batch's does; the controller averages the last
-``average_last`` calls' Q-functions.
+iterations in calls of ``iterations_per_fit``, warm-started from a random network whose input
+scaling follows the log's identification (else the data, by the identification's rule:
+:func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose output starts silent, as the
+growing batch's does; the controller averages the last ``average_last`` calls' Q-functions.
 """
 
 from __future__ import annotations
@@ -156,13 +155,12 @@ def train(
     # network's arbitrary outputs (~0.5, a bias that 30 iterations do not wash out)
     q = silent_copy(start_network(learning_task, recipe, streams.network_seed, magnitudes),
                     config.target_scale)
-    chunk = recipe.offline_call_iterations()
     newest: list[QFunction] = []
     snapshots: list[tuple[int, QFunction]] = []
     seconds = 0.0
     done = 0
     while done < total:
-        step = min(chunk, total - done)
+        step = min(recipe.iterations_per_fit, total - done)
         clock = time.perf_counter()
         q = fit(patterns, learning_task.action_values, config, step, q=q)
         seconds += time.perf_counter() - clock

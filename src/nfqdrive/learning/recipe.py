@@ -47,16 +47,14 @@ class Recipe:
     """Probability of a random action per decision and motor while collecting (the paper)."""
     episodes_per_fit: int = 2
     """The growing batch runs NFQ on all data so far after every this many episodes (paper)."""
-    iterations: int = 60
-    """NFQ iterations of a growing-batch run in all, spread evenly over its NFQ calls
-    (:meth:`call_iterations`), each warm-started from the last Q-function: the paper's budget
-    makes 30 calls of 2, half of it 15 calls of 4, a slow drive's fewer, longer episodes fewer
-    calls of 2-3. Every budget so propagates its costs over as many iterations."""
+    iterations_per_fit: int = 2
+    """NFQ iterations per NFQ call, warm-started from the last Q-function (the 30 calls of a
+    60-episode run add up to 60 iterations). Offline training runs its iterations in calls of
+    this many too, so averaging works the same way."""
     offline_iterations: int = 60
     """NFQ iterations when training from a fixed log (from a silent network, as the growing
-    batch starts), in calls of the size the growing batch's are on this recipe's budget
-    (:meth:`offline_call_iterations`): as many as the growing batch runs (the paper's
-    section IV ran 30; docs/measured-settings.md)."""
+    batch starts): as many as the growing batch runs on the paper's budget, 30 calls of 2 (the
+    paper's section IV ran 30; docs/measured-settings.md)."""
     target_fraction: float = 0.82
     """Training targets are drawn within +- this fraction of the reachable speed (evaluation
     spans 0.9)."""
@@ -98,8 +96,8 @@ class Recipe:
     :attr:`discount_horizon` and the run's seed."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "episodes_per_fit", "iterations", "offline_iterations",
-                     "average_last"):
+        for name in ("episodes", "episodes_per_fit", "iterations_per_fit",
+                     "offline_iterations", "average_last"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"Recipe.{name} must be an int >= 1, got {value!r}")
@@ -153,22 +151,6 @@ class Recipe:
         return dataclasses.replace(self.nfq, discount=self.discount(cycle_time, time_constant),
                                    seed=int(seed))
 
-    def call_iterations(self, call: int, calls: int, done: int) -> int:
-        """NFQ iterations for call ``call`` (from 0) of a run that makes ``calls`` calls and has
-        run ``done`` iterations so far: :attr:`iterations` spread evenly, call k ending at
-        floor((k + 1) * iterations / calls) in all, so a call that could not run (nothing
-        recorded yet) leaves its share to the next. At least 1."""
-        if not 0 <= call < calls:
-            raise ValueError(f"call {call} outside a run of {calls} NFQ calls")
-        return max(1, (call + 1) * self.iterations // calls - done)
-
-    def offline_call_iterations(self) -> int:
-        """Iterations per call when training from a log: the growing batch's on the recipe's
-        budget (:attr:`iterations` over its ceil(episodes / episodes_per_fit) calls), at least
-        1."""
-        calls = -(-self.episodes // self.episodes_per_fit)
-        return max(1, self.iterations // calls)
-
     def learning_task(self, task: SpeedTaskConfig) -> SpeedTaskConfig:
         """``task`` with the recipe's cost shaping: the task learning optimises."""
         return dataclasses.replace(task, inband_cost=float(self.inband_cost))
@@ -202,10 +184,7 @@ class Recipe:
         known = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            hints = "".join(f"; {name}: {_REPLACED[name]}" for name in unknown
-                            if name in _REPLACED)
-            raise ValueError(f"unknown recipe field(s) {unknown}{hints}; known: "
-                             f"{sorted(known)}")
+            raise ValueError(f"unknown recipe field(s) {unknown}; known: {sorted(known)}")
         changes = dict(overrides)
         if "nfq" in changes:
             nfq = changes["nfq"]
@@ -234,11 +213,6 @@ class Recipe:
             return (base if base is not None else cls()).with_overrides(data)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"recipe file {path}: {exc}") from None
-
-
-#: Fields of earlier versions, and what replaced them (named when an old file sets one).
-_REPLACED = {"iterations_per_fit": "replaced by `iterations`, the NFQ iterations of a run in "
-                                   "all (60 = the paper's 30 calls of 2)"}
 
 
 def _cycle(cycle_time: float) -> float:
