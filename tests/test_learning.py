@@ -83,6 +83,26 @@ def test_a_slow_drive_is_discounted_over_a_horizon_its_time_constant_sets():
         Recipe(discount_horizon_max=-1.0)
 
 
+def test_a_lengthened_horizon_widens_the_action_gaps_by_as_much():
+    recipe = Recipe()
+    fast = recipe.discount_horizon / recipe.discount_time_constants / 2
+    slow = 2 * recipe.discount_horizon_max / recipe.discount_time_constants
+    # drives at the recipe's own horizon learn the paper's targets
+    assert recipe.advantage_learning(fast) == 0.0
+    assert recipe.nfq_config(0.033, 0, fast).advantage_learning == 0.0
+    # a horizon k times longer gets gaps k times wider: 1 / (1 - alpha) = k
+    k = recipe.horizon(slow) / recipe.discount_horizon
+    alpha = recipe.advantage_learning(slow)
+    assert 1.0 / (1.0 - alpha) == pytest.approx(k) and k > 2.0
+    config = recipe.nfq_config(0.033, 7, slow)
+    assert config.advantage_learning == pytest.approx(alpha) and config.seed == 7
+    between = recipe.discount_horizon / recipe.discount_time_constants * 1.5
+    assert 0.0 < recipe.advantage_learning(between) < alpha
+    assert "advantage learning alpha" in recipe.describe(0.033, slow)
+    assert "advantage" not in recipe.describe(0.033, fast)
+    # an explicit horizon is the recipe's own: nothing to compensate
+    assert Recipe(discount_horizon=2.0).advantage_learning(slow) == 0.0
+
 def test_streams_are_independent_and_reproducible():
     a, b = Streams.from_seed(4), Streams.from_seed(4)
     assert a.plant_seed == b.plant_seed

@@ -60,7 +60,8 @@ def test_shared_patterns_different_seeds_equal_separate_fits():
 
 def test_own_patterns_warm_starts_and_member_settings_equal_separate_fits():
     """Per-member pattern sets of one size, each warm-started from its own Q (one member from
-    nothing), with different Rprop variants, discounts, step sizes and initial_q."""
+    nothing), with different Rprop variants, discounts, step sizes, initial_q and advantage
+    learning."""
     sets = [transitions(150, seed) for seed in (1, 2, 3, 4)]
     base = NFQConfig(hidden=(5,), epochs=20)
     starts = [fit(sets[k], ACTIONS, dataclasses.replace(base, seed=10 + k), 1) for k in range(3)]
@@ -69,7 +70,8 @@ def test_own_patterns_warm_starts_and_member_settings_equal_separate_fits():
         dataclasses.replace(base, seed=0, rprop="rprop+"),
         dataclasses.replace(base, seed=1, rprop="irprop+", discount=0.9, delta0=0.2),
         dataclasses.replace(base, seed=2, rprop="rprop-", eta_plus=1.1, delta_max=5.0),
-        dataclasses.replace(base, seed=3, initial_q="network", target_clip=(0.01, 0.99)),
+        dataclasses.replace(base, seed=3, initial_q="network", target_clip=(0.01, 0.99),
+                            advantage_learning=0.5),
     ]
     batched = fit_many(sets, ACTIONS, configs, 2, q=starts)
     for k in range(4):
@@ -85,8 +87,8 @@ def test_reinit_and_hint_to_goal_members_equal_separate_fits():
     sets = [transitions(120, seed) for seed in (5, 6)]
     goals = [np.zeros((1, 2)), np.full((3, 2), 0.1)]
     cfgs = [NFQConfig(hidden=(4, 4), epochs=15, hint_to_goal=0.1, reinit_each_iteration=r,
-                      seed=s, input_scaling=scaling)
-            for r, s, scaling in ((True, 3, "standard"), (False, 4, "none"))]
+                      seed=s, input_scaling=scaling, advantage_learning=alpha)
+            for r, s, scaling, alpha in ((True, 3, "standard", 0.3), (False, 4, "none", 0.0))]
     start = fit(sets[0], ACTIONS, NFQConfig(hidden=(4, 4), epochs=5), 1)
     batched = fit_many(sets, ACTIONS, cfgs, 2, q=start, goal_states=goals)
     for k in range(2):

@@ -72,6 +72,9 @@ def test_removed_weight_decay_reads_only_at_its_neutral_value():
         (dict(dtype="float16"), "dtype must be one of"),
         (dict(initial_q="random"), "initial_q must be one of"),
         (dict(seed=1.5), "seed must be an int"),
+        (dict(advantage_learning=1.0), r"advantage_learning must be a number in \[0, 1\)"),
+        (dict(advantage_learning=-0.1), "advantage_learning must be"),
+        (dict(advantage_learning=True), "advantage_learning must be"),
     ],
 )
 def test_invalid_fields_raise_naming_the_field(kwargs, match):

@@ -96,6 +96,25 @@ def test_zero_cost_goal_with_hint_to_goal_matches_dynamic_programming():
     check_against_dp(q, False, max_tol=0.06, mean_tol=0.015)
 
 
+def test_advantage_learning_widens_every_gap_and_keeps_the_policy():
+    """alpha = 0.5 on the episodic chain: the fixed point is V* + (Q* - V*) / (1 - alpha),
+    every action's gap to the best doubled, the greedy policy Q*'s. Tolerances: >= 95 % greedy
+    matches, max error 0.08, mean 0.02 (10 seeds measured: all policies exact, worst max
+    0.034, worst mean 0.008); the paper's targets would sit at Q*, up to 0.127 away."""
+    alpha = 0.5
+    q_star = chain_optimal_q(True)[start_cells(True)]
+    v_star = q_star.min(axis=1, keepdims=True)
+    widened = v_star + (q_star - v_star) / (1.0 - alpha)
+    cfg = NFQConfig(**{**CHAIN.to_dict(), "advantage_learning": alpha})
+    q = fit(chain_transitions(episodic=True), MOVES.astype(float), cfg, 40)
+    cells = encode(start_cells(True))
+    assert (q.greedy(cells) == q_star.argmin(axis=1)).mean() >= 0.95
+    err = np.abs(q(cells) - widened)
+    assert err.max() < 0.08, err.max()
+    assert err.mean() < 0.02, err.mean()
+    assert np.abs(q_star - widened).max() > 0.1
+
+
 def test_terminal_transitions_are_not_bootstrapped():
     """With the cliff flagged terminal its Q is the failure cost; if NFQ bootstrapped through
     it, Q(1, left) would exceed 0.5 by gamma * Q(cliff)."""

@@ -269,6 +269,7 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
     cost = (f"c = {s.task.step_cost:g} outside the band, c * {r.inband_cost:g} * "
             "(E / band)^2 inside" if r.inband_cost > 0 else
             f"eq. (2), c = {s.task.step_cost:g}")
+    alpha = r.advantage_learning(ident["time_constant_s"])
     lines = [
         "# Section III: NFQ speed control of the simulated DC motor", "",
         f"Drive `{config.motor}`; identified in {ident['seconds']:.1f} s: reachable speed "
@@ -285,7 +286,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
         f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else ""),
         f"- training targets within +-{r.target_fraction:.0%} of the reachable speed "
         f"({r.low_target_share:.0%} of the episodes within +-20 % of that); cost {cost}, "
-        "charged on the state each action leads to",
+        "charged on the state each action leads to"
+        + (f"; advantage learning (alpha {alpha:.2f}: every action's gap to the best widened "
+           "by 1 / (1 - alpha))" if alpha > 0 else ""),
         f"- transitions: {metrics['transitions']} ({metrics['interaction_seconds']:.0f} s of "
         f"interaction); NFQ training time {metrics['training_seconds']:.1f} s", "",
         "## Against the bound", "",

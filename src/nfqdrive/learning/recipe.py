@@ -92,8 +92,8 @@ class Recipe:
     """Network and Rprop settings: hidden layers of 20 instead of the paper's 10, and Rprop's
     largest step 1 instead of 50, because over 30 warm-started NFQ calls the larger steps let
     weights grow to 1e4-1e5 and late calls unlearn a good controller
-    (docs/measured-settings.md). Its ``discount`` and ``seed`` are set per run from
-    :attr:`discount_horizon` and the run's seed."""
+    (docs/measured-settings.md). Its ``discount``, ``advantage_learning`` and ``seed`` are set
+    per run (:meth:`nfq_config`)."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_fit", "iterations_per_fit",
@@ -145,10 +145,27 @@ class Recipe:
         s."""
         return math.exp(-_cycle(cycle_time) / self.horizon(time_constant))
 
+    def advantage_learning(self, time_constant: float = 0.0) -> float:
+        """Advantage learning's alpha for a drive of ``time_constant`` s: 1 - (the recipe's
+        :attr:`discount_horizon`) / (the drive's :meth:`horizon`), 0 where the time-constant
+        rule leaves the horizon as it is (the paper's targets).
+
+        A horizon k times the recipe's lets a slow drive's values span k times the range
+        (c / (1 - gamma)), as its long reversals sum k times as many costs, while starting such
+        a reversal one cycle late still costs at most c more: against a fit error that grows
+        with the range fitted, the actions' gaps shrink about k-fold, and the wrong action
+        wins by approximation error. Advantage learning multiplies every gap by
+        1 / (1 - alpha) = k and keeps the optimal action's value and the greedy policy
+        (:attr:`NFQConfig.advantage_learning`); drives at the recipe's horizon keep the
+        paper's targets.
+        """
+        return max(0.0, 1.0 - self.discount_horizon / self.horizon(time_constant))
+
     def nfq_config(self, cycle_time: float, seed: int, time_constant: float = 0.0) -> NFQConfig:
-        """:attr:`nfq` with the discount of ``cycle_time`` and ``time_constant`` (s) and the
-        run's seed."""
+        """:attr:`nfq` with the discount and advantage learning of ``cycle_time`` and
+        ``time_constant`` (s) and the run's seed."""
         return dataclasses.replace(self.nfq, discount=self.discount(cycle_time, time_constant),
+                                   advantage_learning=self.advantage_learning(time_constant),
                                    seed=int(seed))
 
     def learning_task(self, task: SpeedTaskConfig) -> SpeedTaskConfig:
@@ -159,9 +176,11 @@ class Recipe:
         """One line on what the recipe does at ``cycle_time`` s for a drive of
         ``time_constant`` s (for reports and ``train``)."""
         cycles = self.episode_cycles(cycle_time, time_constant)
+        alpha = self.advantage_learning(time_constant)
         return (f"{cycles} cycles per {cycles * cycle_time:g} s episode, discount "
                 f"{self.discount(cycle_time, time_constant):.4f} per {1e3 * cycle_time:g} ms "
-                f"cycle ({self.horizon(time_constant):.3f} s horizon)")
+                f"cycle ({self.horizon(time_constant):.3f} s horizon)"
+                + (f", advantage learning alpha {alpha:.2f}" if alpha > 0 else ""))
 
     # ------------------------------------------------------------------ files
     def to_dict(self) -> dict[str, Any]:

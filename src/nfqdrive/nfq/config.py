@@ -103,6 +103,13 @@ class NFQConfig:
     network, literally the paper's fig. 3, which adds its arbitrary outputs (~0.5) to every
     first target). Ignored when ``fit`` continues from a given Q-function."""
 
+    advantage_learning: float = 0.0
+    """Advantage learning's alpha, in [0, 1) (0: the paper's targets): every target adds
+    alpha * (Q_k(s, a) - min_b Q_k(s, b)). The optimal action's value is unchanged and every
+    other action's gap to it grows by 1 / (1 - alpha) at the fixed point, so the greedy policy
+    is the same, but actions whose values differ by less than the network's fit error (a
+    long speed reversal started one cycle late) no longer swap places."""
+
     hint_to_goal: float = 0.0
     """Hint-to-goal: the number of artificial goal patterns (goal state, random action,
     target 0) added to every pattern set, as a fraction of the number of transitions
@@ -134,6 +141,10 @@ class NFQConfig:
             raise ValueError(f"epochs must be an int >= 1, got {self.epochs!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed must be an int, got {self.seed!r}")
+        alpha = self.advantage_learning
+        if isinstance(alpha, bool) or not isinstance(alpha, int | float) \
+                or not 0.0 <= alpha < 1.0:
+            raise ValueError(f"advantage_learning must be a number in [0, 1), got {alpha!r}")
         if not isinstance(self.reinit_each_iteration, bool):
             raise ValueError(
                 f"reinit_each_iteration must be a bool, got {self.reinit_each_iteration!r}"

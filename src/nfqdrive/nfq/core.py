@@ -35,7 +35,8 @@ and the training precision."""
 
 MEMBER_FIELDS = ("seed", "rprop", "delta0", "eta_plus", "eta_minus", "delta_min", "delta_max",
                  "discount", "init_range", "input_scaling", "target_scale", "target_clip",
-                 "reinit_each_iteration", "initial_q")
+                 "reinit_each_iteration", "initial_q",
+                 "advantage_learning")
 """NFQConfig fields in which members of ``fit_many`` may differ."""
 
 
@@ -125,9 +126,9 @@ def fit_many(
         configs: One NFQConfig for every member, or one per member. Members may differ in
             ``MEMBER_FIELDS`` (seed, rprop variant, delta0, eta_plus, eta_minus, delta_min,
             delta_max, discount, init_range, input_scaling, target_scale, target_clip,
-            reinit_each_iteration, initial_q) and must agree in ``SHARED_FIELDS`` (hidden,
-            activation, output_activation, epochs, hint_to_goal, dtype); a difference there
-            raises ``ValueError`` naming the member and field.
+            reinit_each_iteration, initial_q, advantage_learning) and must agree in
+            ``SHARED_FIELDS`` (hidden, activation, output_activation, epochs, hint_to_goal,
+            dtype); a difference there raises ``ValueError`` naming the member and field.
         iterations: NFQ iterations, the same for every member, >= 1.
         q: None, one QFunction every member continues from, or one per member (an entry may
             be None: that member starts afresh); as ``fit``'s ``q``.
@@ -195,13 +196,23 @@ def fit_many(
                              member_configs, threads=threads, train=False)
     for i, m in enumerate(members[1:], start=1):  # one at a time: ~20 MB each at 60 000
         evaluator.load_inputs(m.next_state_inputs(), member=i)
+    # Q_k(s, b) at every pattern's own state, for advantage learning's action gap.
+    here = None
+    if any(m.config.advantage_learning > 0 for m in members):
+        here = RpropTrainer(first.state_inputs(), first.sizes, first.activations,
+                            member_configs, threads=threads, train=False)
+        for i, m in enumerate(members[1:], start=1):
+            here.load_inputs(m.state_inputs(), member=i)
 
     bar = _Progress(iterations) if progress else None
     try:
         for k in range(iterations):
             next_q = (evaluator.outputs_many([m.layers for m in members])
                       if any(m.bootstraps_from_net(k) for m in members) else None)
-            targets = np.stack([m.pattern_targets(k, None if next_q is None else next_q[i])
+            here_q = (here.outputs_many([m.layers for m in members])
+                      if here is not None and next_q is not None else None)
+            targets = np.stack([m.pattern_targets(k, None if next_q is None else next_q[i],
+                                                  None if here_q is None else here_q[i])
                                 for i, m in enumerate(members)])
             for m in members:
                 if m.config.reinit_each_iteration and k > 0:
@@ -292,26 +303,43 @@ class _Member:
         x = np.hstack([np.repeat(t.next_states, n_actions, axis=0), np.tile(self.av, (self.n, 1))])
         return (x - self.offset) * self.scale
 
+    def state_inputs(self) -> np.ndarray:
+        """As :meth:`next_state_inputs` for the patterns' own states s_i."""
+        t, n_actions = self.transitions, self.av.shape[0]
+        x = np.hstack([np.repeat(t.states, n_actions, axis=0), np.tile(self.av, (self.n, 1))])
+        return (x - self.offset) * self.scale
+
     def bootstraps_from_net(self, k: int) -> bool:
         """Whether iteration k's targets need this network's Q_k(s', b)."""
         return not (k == 0 and (self.q is not None and self.warm_q is None
                                 or not self.q_0_is_net))
 
-    def pattern_targets(self, k: int, next_q: np.ndarray | None) -> np.ndarray:
-        """generate_pattern_set of iteration k: target = c + gamma * min_b Q_k(s', b), in
-        network units (scaled and clipped), hint patterns last; ``next_q``: the network's
-        outputs on ``next_state_inputs`` when ``bootstraps_from_net(k)``."""
+    def pattern_targets(self, k: int, next_q: np.ndarray | None,
+                        here_q: np.ndarray | None = None) -> np.ndarray:
+        """generate_pattern_set of iteration k: target = c + gamma * min_b Q_k(s', b)
+        (+ alpha * (Q_k(s, a) - min_b Q_k(s, b)) under advantage learning), in network units
+        (scaled and clipped), hint patterns last; ``next_q`` and ``here_q``: the network's
+        outputs on ``next_state_inputs`` and ``state_inputs`` when ``bootstraps_from_net(k)``."""
         t, config = self.transitions, self.config
+        here = None  # Q_k(s_i, b), cost units; None where Q_k is zero
         if k == 0 and self.q is not None and self.warm_q is None:
             bootstrap = self.q(t.next_states).min(axis=1)
+            if config.advantage_learning > 0:
+                here = self.q(t.states)
         elif k == 0 and not self.q_0_is_net:
             bootstrap = np.zeros(self.n)
         else:
             assert next_q is not None
             bootstrap = next_q.reshape(self.n, -1).min(axis=1) / self.target_scale
+            if config.advantage_learning > 0:
+                assert here_q is not None
+                here = here_q.reshape(self.n, -1) / self.target_scale
         # A terminal s' ends the task: its target is the transition's cost alone.
         bootstrap[t.terminal] = 0.0
         targets = t.costs + config.discount * bootstrap
+        if here is not None:
+            targets += config.advantage_learning * (here[np.arange(self.n), t.actions]
+                                                    - here.min(axis=1))
         net_targets = np.concatenate([targets, np.zeros(self.n_hint)]) * self.target_scale
         if config.output_activation == "sigmoid" and config.target_clip is not None:
             np.clip(net_targets, *config.target_clip, out=net_targets)
