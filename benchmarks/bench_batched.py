@@ -40,7 +40,7 @@ from nfqdrive.nfq import NFQConfig, QFunction, RpropTrainer, Transitions, fit, f
 
 ACTIONS = np.array([-0.3, -0.1, -0.01, 0.0, 0.01, 0.1, 0.3])
 CONFIG = NFQConfig(hidden=(20, 20))  # nfqdrive motor's network; epochs 300 (the default)
-ITERATIONS = 2  # LearningConfig.iterations_per_fit
+ITERATIONS = 2  # Recipe.iterations_per_fit: iterations per NFQ call
 
 
 def pattern_set(n: int, seed: int) -> Transitions:

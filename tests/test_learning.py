@@ -103,6 +103,7 @@ def test_a_lengthened_horizon_widens_the_action_gaps_by_as_much():
     # an explicit horizon is the recipe's own: nothing to compensate
     assert Recipe(discount_horizon=2.0).advantage_learning(slow) == 0.0
 
+
 def test_streams_are_independent_and_reproducible():
     a, b = Streams.from_seed(4), Streams.from_seed(4)
     assert a.plant_seed == b.plant_seed
