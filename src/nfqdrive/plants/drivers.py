@@ -105,6 +105,70 @@ class DriverCounters:
         return {k: v for k, v in asdict(self).items() if v and k not in skip}
 
 
+class DriverLink:
+    """What both driver plants share on their link: its timing and state
+    (:meth:`_init_link`), and how a fault is met: noted (``last_problem`` and the plant
+    module's log), counted, answered with a best-effort duty 0 where the link may still carry
+    it, and raised as the error the runtime handles. A plant using it sets ``_log`` and
+    ``_device`` (its name in messages) and defines ``_stop_quietly`` (one best-effort stop,
+    never raising) and ``close``."""
+
+    _log: logging.Logger
+    _device: str
+
+    def _init_link(self, port: str, cycle_time: float, timeout: float | None) -> None:
+        """Check and set ``port``, ``cycle_time`` (s) and ``timeout`` (s, default a quarter
+        of the cycle), fresh counters and no problem yet; the link counts as closed until the
+        plant opens it."""
+        if not (math.isfinite(cycle_time) and cycle_time > 0):
+            raise ValueError(f"cycle_time must be > 0 s, got {cycle_time}")
+        self.port = port
+        self.cycle_time = float(cycle_time)
+        self.timeout = float(timeout) if timeout is not None else 0.25 * self.cycle_time
+        if not (math.isfinite(self.timeout) and self.timeout > 0):
+            raise ValueError(f"timeout must be > 0 s, got {timeout}")
+        self.counters = DriverCounters()
+        self.last_problem: str | None = None
+        """The most recent fault on the link, as text (None while all is well)."""
+        self._closed = True
+
+    def _stop_quietly(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> typing.Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise DriverLost(f"{self.port}: the {self._device} plant is closed")
+
+    def _note(self, text: str) -> None:
+        self.last_problem = text
+        self._log.warning("%s: %s", self.port, text)
+
+    def _lost(self, text: str) -> None:
+        self.counters.device_lost += 1
+        self._note(f"device lost ({text})")
+        raise DriverLost(f"{self.port}: {text}")
+
+    def _timeout(self, text: str) -> None:
+        self.counters.timeouts += 1
+        self._note(text)
+        self._stop_quietly()
+        raise DriverTimeout(f"{self.port}: {text}")
+
+    def _fault(self, text: str) -> None:
+        self._note(text)
+        self._stop_quietly()
+        raise DriverFault(f"{self.port}: {text}")
+
+
 # --------------------------------------------------------------------------- configs
 def check_positive(owner: str, name: str, value: float) -> None:
     """One-line ValueError unless ``value`` is finite and > 0."""

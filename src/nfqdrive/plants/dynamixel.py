@@ -28,11 +28,9 @@ from typing import Any
 import numpy as np
 
 from nfqdrive.plants.drivers import (
-    DriverCounters,
-    DriverFault,
+    DriverLink,
     DriverLost,
     DriverSetupError,
-    DriverTimeout,
     check_positive,
     import_vendor,
 )
@@ -169,7 +167,7 @@ def _port_handler_class(sdk: Any) -> type:
     return TimedPortHandler
 
 
-class DynamixelPlant:
+class DynamixelPlant(DriverLink):
     """Dynamixel servos (Protocol 2.0, X series) in PWM mode, as a
     :class:`~nfqdrive.plants.Plant`.
 
@@ -186,6 +184,9 @@ class DynamixelPlant:
     ``close()`` also turns the torque off and closes the port (also on leaving ``with``).
     """
 
+    _log = log
+    _device = "Dynamixel"
+
     def __init__(
         self,
         port: str,
@@ -194,8 +195,7 @@ class DynamixelPlant:
         cycle_time: float = 0.033,
         timeout: float | None = None,
     ) -> None:
-        if not (math.isfinite(cycle_time) and cycle_time > 0):
-            raise ValueError(f"cycle_time must be > 0 s, got {cycle_time}")
+        self._init_link(port, cycle_time, timeout)
         self.config = config if config is not None else DynamixelConfig()
         self.ids = tuple(int(i) for i in ids)
         if not self.ids or len(set(self.ids)) != len(self.ids):
@@ -204,21 +204,12 @@ class DynamixelPlant:
             if not 0 <= i <= 252:
                 raise ValueError(f"Dynamixel ID {i} is outside 0..252")
         self.n_motors = len(self.ids)
-        self.port = port
-        self.cycle_time = float(cycle_time)
-        self.timeout = float(timeout) if timeout is not None else 0.25 * self.cycle_time
-        if not (math.isfinite(self.timeout) and self.timeout > 0):
-            raise ValueError(f"timeout must be > 0 s, got {timeout}")
-        self.counters = DriverCounters()
-        self.last_problem: str | None = None
-        """The most recent fault on the link, as text (None while all is well)."""
         self.models: dict[int, int] = {}
         """Model number per ID (from Ping)."""
         self.firmware: dict[int, int] = {}
         """Firmware version per ID (from Ping)."""
         self.applied_pwm = np.zeros(self.n_motors, dtype=int)
         """Present PWM per servo in the last reading (what the servo applies)."""
-        self._closed = True
         self._last_io = -math.inf
 
         sdk = import_vendor("dynamixel_sdk", "dynamixel-sdk", "Dynamixel")
@@ -307,20 +298,10 @@ class DynamixelPlant:
                 "firmware": {str(i): v for i, v in self.firmware.items()},
                 "config": asdict(self.config)}
 
-    def __enter__(self) -> DynamixelPlant:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def __repr__(self) -> str:
         return f"DynamixelPlant({self.port!r}, ids={list(self.ids)})"
 
     # --------------------------------------------------------------- internals
-    def _check_open(self) -> None:
-        if self._closed:
-            raise DriverLost(f"{self.port}: the Dynamixel plant is closed")
-
     def _sdk_call(self, fn: Any, *args: Any) -> Any:
         """An SDK call with port failures mapped onto DriverLost."""
         try:
@@ -450,26 +431,8 @@ class DynamixelPlant:
         status, result, _ = self._sdk_call(self._ph.read1ByteTxRx, dxl_id, ADDR_HARDWARE_ERROR)
         names = [n for bit, n in HARDWARE_ERRORS.items() if status & bit] \
             if result == self._sdk.COMM_SUCCESS else ["unread"]
-        text = (f"Dynamixel {dxl_id} reports a hardware error (Hardware Error Status "
-                f"0x{status:02X}: {', '.join(names) or 'unknown'}; it turned its torque off)")
-        self._note(text)
-        self._stop_quietly()
-        raise DriverFault(f"{self.port}: {text}")
-
-    def _note(self, text: str) -> None:
-        self.last_problem = text
-        log.warning("%s: %s", self.port, text)
-
-    def _lost(self, text: str) -> None:
-        self.counters.device_lost += 1
-        self._note(f"device lost ({text})")
-        raise DriverLost(f"{self.port}: {text}")
-
-    def _timeout(self, text: str) -> None:
-        self.counters.timeouts += 1
-        self._note(text)
-        self._stop_quietly()
-        raise DriverTimeout(f"{self.port}: {text}")
+        self._fault(f"Dynamixel {dxl_id} reports a hardware error (Hardware Error Status "
+                    f"0x{status:02X}: {', '.join(names) or 'unknown'}; it turned its torque off)")
 
     def _stop_quietly(self) -> None:
         self.counters.stops_sent += 1

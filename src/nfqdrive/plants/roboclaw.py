@@ -25,10 +25,9 @@ from typing import Any
 import numpy as np
 
 from nfqdrive.plants.drivers import (
-    DriverCounters,
+    DriverLink,
     DriverLost,
     DriverSetupError,
-    DriverTimeout,
     check_positive,
     import_vendor,
 )
@@ -184,7 +183,7 @@ class _Link:
     reset_input_buffer = flushInput
 
 
-class RoboClawPlant:
+class RoboClawPlant(DriverLink):
     """One or more RoboClaws on one packet-serial port, as a :class:`~nfqdrive.plants.Plant`.
 
     Args:
@@ -203,6 +202,9 @@ class RoboClawPlant:
     and closes the port (also on leaving a ``with`` block).
     """
 
+    _log = log
+    _device = "RoboClaw"
+
     def __init__(
         self,
         port: str,
@@ -211,8 +213,7 @@ class RoboClawPlant:
         cycle_time: float = 0.033,
         timeout: float | None = None,
     ) -> None:
-        if not (math.isfinite(cycle_time) and cycle_time > 0):
-            raise ValueError(f"cycle_time must be > 0 s, got {cycle_time}")
+        self._init_link(port, cycle_time, timeout)
         self.config = config if config is not None else RoboClawConfig()
         self.addresses = tuple(int(a) for a in addresses)
         if not self.addresses:
@@ -225,19 +226,10 @@ class RoboClawPlant:
         if self.n_motors > channels:
             raise ValueError(f"RoboClawConfig.motors is {self.n_motors}, but "
                              f"{len(self.addresses)} address(es) have {channels} channels")
-        self.port = port
-        self.cycle_time = float(cycle_time)
-        self.timeout = float(timeout) if timeout is not None else 0.25 * self.cycle_time
-        if not (math.isfinite(self.timeout) and self.timeout > 0):
-            raise ValueError(f"timeout must be > 0 s, got {timeout}")
-        self.counters = DriverCounters()
-        self.last_problem: str | None = None
-        """The most recent fault on the link, as text (None while all is well)."""
         self.firmware: dict[int, str] = {}
         """Firmware version string per address (Read Firmware Version, 21)."""
         self.status: dict[int, int] = {}
         """Status word per address at connect (Read Status, 90)."""
-        self._closed = True
         self._u_sent = np.zeros(channels)
         self._counts: list[int] | None = None
 
@@ -334,20 +326,10 @@ class RoboClawPlant:
                 "status": {str(a): f"0x{s:08X}" for a, s in self.status.items()},
                 "config": asdict(self.config)}
 
-    def __enter__(self) -> RoboClawPlant:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def __repr__(self) -> str:
         return f"RoboClawPlant({self.port!r}, addresses={list(self.addresses)})"
 
     # --------------------------------------------------------------- internals
-    def _check_open(self) -> None:
-        if self._closed:
-            raise DriverLost(f"{self.port}: the RoboClaw plant is closed")
-
     def _connect(self) -> None:
         for a in self.addresses:
             self._link.begin()
@@ -423,21 +405,6 @@ class RoboClawPlant:
         if isinstance(result, tuple):
             return bool(result) and bool(result[0])
         return bool(result)
-
-    def _note(self, text: str) -> None:
-        self.last_problem = text
-        log.warning("%s: %s", self.port, text)
-
-    def _lost(self, text: str) -> None:
-        self.counters.device_lost += 1
-        self._note(f"device lost ({text})")
-        raise DriverLost(f"{self.port}: {text}")
-
-    def _timeout(self, text: str) -> None:
-        self.counters.timeouts += 1
-        self._note(text)
-        self._stop_quietly()
-        raise DriverTimeout(f"{self.port}: {text}")
 
     def _stop_quietly(self) -> None:
         duty = RoboClawConfig.duty(np.zeros(2))

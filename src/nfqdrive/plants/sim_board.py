@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 import tty
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import IO, TextIO
@@ -379,20 +380,21 @@ def open_pty() -> tuple[int, int, str]:
     return master, slave, os.ttyname(slave)
 
 
-class BoardThread:
-    """A :class:`SimBoard` served on its own pseudo-terminal from a background thread (for
-    tests and demos in one process). Use as a context manager; ``path`` is the device."""
+class PtyThread:
+    """``serve(fd, stopped)`` answering on its own pseudo-terminal from a background thread
+    (for tests, benchmarks and demos in one process). Use as a context manager; ``path`` is
+    the device; ``close()`` stops serving and closes both ends of the terminal, as a pulled USB
+    cable would (the client's reads and writes then fail)."""
 
-    def __init__(self, board: SimBoard) -> None:
-        self.board = board
+    def __init__(self, serve: Callable[[int, Callable[[], bool]], None], name: str) -> None:
         self.master, self._slave, self.path = open_pty()
         self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=board.serve, args=(self.master, self._stop.is_set), daemon=True,
-            name="SimBoard")
+        self._thread = threading.Thread(target=serve, args=(self.master, self._stop.is_set),
+                                        daemon=True, name=name)
         self._thread.start()
 
     def close(self) -> None:
+        """Stop serving and close both ends of the terminal."""
         self._stop.set()
         self._thread.join(timeout=5)
         for fd in (self.master, self._slave):
@@ -401,11 +403,20 @@ class BoardThread:
             except OSError:
                 pass
 
-    def __enter__(self) -> BoardThread:
+    def __enter__(self) -> typing.Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class BoardThread(PtyThread):
+    """A :class:`SimBoard` served on its own pseudo-terminal from a background thread
+    (:class:`PtyThread`)."""
+
+    def __init__(self, board: SimBoard) -> None:
+        self.board = board
+        super().__init__(board.serve, "SimBoard")
 
 
 def serve(

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from nfqdrive.episodes import target_schedule
 from nfqdrive.plants.protocol import Plant, Reading, check_amplifier_input, declared_limits
 from nfqdrive.runtime.realtime import RealtimeState, enter_realtime, leave_realtime
 
@@ -353,28 +354,6 @@ def schedule(levels: Any, hold_cycles: int, n_motors: int = 1) -> np.ndarray:
     return np.repeat(np.vstack(rows), hold_cycles, axis=0)
 
 
-def _targets(targets: Any, cycles: int | None, n: int) -> np.ndarray:
-    arr = np.asarray(targets, dtype=float)
-    if arr.ndim == 0:
-        if cycles is None:
-            raise ValueError("a constant target needs cycles=")
-        arr = np.full((cycles, n), float(arr))
-    elif arr.ndim == 1:
-        arr = np.repeat(arr[:, None], n, axis=1)
-    elif arr.ndim != 2 or arr.shape[1] != n:
-        raise ValueError(f"targets must have shape (cycles, {n}), (cycles,) or (), got "
-                         f"{arr.shape}")
-    if cycles is not None:
-        if cycles > arr.shape[0]:
-            raise ValueError(f"targets cover {arr.shape[0]} cycles, {cycles} requested")
-        arr = arr[:cycles]
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("targets must be finite")
-    arr = np.ascontiguousarray(arr)
-    arr.setflags(write=False)  # controllers get row views; they must not edit the schedule
-    return arr
-
-
 def run_loop(
     plant: Plant,
     controller: Any,
@@ -395,7 +374,8 @@ def run_loop(
         controller: A SpeedController (``reset(u0)`` is called with zeros before the first
             cycle and after a watchdog trip) or a plain callable ``(reading, target) -> u``.
         targets: Target wheel speeds, rad/s: shape ``(cycles, n_motors)``, ``(cycles,)`` (same
-            for all motors) or a scalar (needs ``cycles``); see :func:`schedule`.
+            for all motors) or a scalar (needs ``cycles``); see
+            :func:`nfqdrive.episodes.target_schedule` (and :func:`schedule`).
         cycles: Number of cycles (default: the length of ``targets``).
         config: Timing and safety settings.
         observer: Called after each cycle's step as ``observer(k, reading_seen, target, u,
@@ -413,7 +393,7 @@ def run_loop(
     """
     cfg = config if config is not None else LoopConfig()
     n = int(plant.n_motors)
-    target_arr = _targets(targets, cycles, n)
+    target_arr = target_schedule(targets, n, cycles)
     total = target_arr.shape[0]
     period = float(cfg.period if cfg.period is not None else plant.cycle_time)
     paced = cfg.paced

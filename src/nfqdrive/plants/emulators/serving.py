@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, TextIO
 
-from nfqdrive.plants.sim_board import open_pty
+from nfqdrive.plants.sim_board import PtyThread, open_pty
 
 
 @dataclass(frozen=True)
@@ -102,39 +102,17 @@ def serve_fd(engine: StreamEngine, fd: int, should_stop: Callable[[], bool],
                 continue
 
 
-class EmulatorThread:
-    """An emulator served on its own pseudo-terminal from a background thread (for tests and
-    benchmarks in one process). Use as a context manager; ``path`` is the device.
-
-    ``unplug()`` closes the terminal as a pulled USB cable would: the client's reads and
-    writes then fail.
-    """
+class EmulatorThread(PtyThread):
+    """An emulator served on its own pseudo-terminal from a background thread
+    (:class:`~nfqdrive.plants.sim_board.PtyThread`); ``unplug()`` is its ``close()``."""
 
     def __init__(self, engine: StreamEngine) -> None:
         self.engine = engine
-        self.master, self._slave, self.path = open_pty()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=serve_fd,
-                                        args=(engine, self.master, self._stop.is_set),
-                                        daemon=True, name=type(engine).__name__)
-        self._thread.start()
+        super().__init__(lambda fd, stopped: serve_fd(engine, fd, stopped),
+                         type(engine).__name__)
 
     def unplug(self) -> None:
-        """Stop serving and close both ends of the terminal."""
-        self._stop.set()
-        self._thread.join(timeout=5)
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    close = unplug
-
-    def __enter__(self) -> EmulatorThread:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
+        """Stop serving and close both ends of the terminal, as a pulled USB cable would."""
         self.close()
 
 
