@@ -28,9 +28,11 @@ def test_collect_train_run_through_an_emulated_driver(tmp_path, protocol, spec):
         loaded = read_log(log)
         first = loaded.metadata["identification_cycles"]  # longer than the 2 x 15 budget:
         planned = (first + sum(episode_lengths(2 * 15, 15, first))) * 3  # one episode
-        # a late cycle is invalid and gives no transition: every motor-cycle is logged or counted
+        # a late cycle is invalid and gives no transition: every motor-cycle is logged or
+        # counted, and on a machine shared with other work (CI beside a sweep lost 7 of 230
+        # cycles) no more than a twentieth is lost
         not_logged = int(re.search(r"\((\d+) motor-cycles not logged", result.output).group(1))
-        assert len(loaded) + not_logged == planned and not_logged <= 3 * 3, result.output
+        assert len(loaded) + not_logged == planned and not_logged <= planned // 20, result.output
         assert loaded.metadata["plant"]["class"] != "DCMotor"
         config = tmp_path / "recipe.json"
         config.write_text('{"nfq": {"epochs": 5, "hidden": [6, 5]}, "relabel_targets": 0}')

@@ -57,7 +57,8 @@ CycleOpt = Annotated[float | None, typer.Option(
     "output 0 are timed; a period shorter than a controller decision plus a plant step takes "
     "is refused, one with less than half of it to spare draws a warning.")]
 TimeoutOpt = Annotated[float | None, typer.Option(
-    "--timeout", help="Serial reply timeout, s (default: half the cycle time).")]
+    "--timeout", help="Serial reply timeout, s (default: half the cycle time on a serial "
+    "board, a quarter on a RoboClaw or Dynamixel, whose libraries try a request twice).")]
 RealtimeOpt = Annotated[bool, typer.Option(
     "--realtime/--no-realtime", help="Try SCHED_FIFO scheduling and locked memory for the "
     "loop (needs root or CAP_SYS_NICE; never fails if refused, says why).")]
