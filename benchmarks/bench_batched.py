@@ -6,8 +6,8 @@ best and median reported; ``--sizes 60000 30000`` pattern counts; ``--members 5`
 every variant is timed in the same process, repetitions interleaved, so a load spike hits
 every variant alike.
 
-The workload is the motor learning's NFQ call (section III, ``nfqdrive motor``): a 5-20-20-1
-sigmoid network (4 state variables + the action dU), 7 actions, 300 Rprop epochs per
+The workload is the motor learning's NFQ call (section III, ``nfqdrive motor``): the recipe's
+sigmoid network (5-20-20-1: 4 state variables + the action dU), 7 actions, 300 Rprop epochs per
 iteration, 2 iterations per call, each member warm-started from its own Q-function and
 trained on its own pattern set of the same size (the learning curve's seeds each collect
 their own data): about 6 000 transitions x 10 (the recorded ones plus 9 relabelled copies) =
@@ -36,10 +36,12 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from nfqdrive.learning import Recipe
 from nfqdrive.nfq import NFQConfig, QFunction, RpropTrainer, Transitions, fit, fit_many
 
 ACTIONS = np.array([-0.3, -0.1, -0.01, 0.0, 0.01, 0.1, 0.3])
-CONFIG = NFQConfig(hidden=(20, 20))  # nfqdrive motor's network; epochs 300 (the default)
+HIDDEN = Recipe().nfq.hidden  # nfqdrive motor's network
+CONFIG = NFQConfig(hidden=HIDDEN)  # epochs 300 (the default)
 ITERATIONS = 2  # Recipe.iterations_per_fit: iterations per NFQ call
 
 
@@ -61,7 +63,7 @@ def pattern_set(n: int, seed: int) -> Transitions:
 def warm_start(t: Transitions, seed: int) -> QFunction:
     """A start Q-function like the previous NFQ call's (a few epochs, so the call's targets
     bootstrap from a trained-looking net)."""
-    return fit(t, ACTIONS, NFQConfig(hidden=(20, 20), epochs=20, seed=seed), 1)
+    return fit(t, ACTIONS, NFQConfig(hidden=HIDDEN, epochs=20, seed=seed), 1)
 
 
 @contextlib.contextmanager
@@ -79,7 +81,7 @@ def patched(obj: object, **attrs: object) -> Iterator[None]:
 def variants(n: int, members: int, explore: bool) -> dict[str, Callable[[], object]]:
     sets = [pattern_set(n, seed) for seed in range(members)]
     starts = [warm_start(t, seed) for seed, t in enumerate(sets)]
-    configs = [NFQConfig(hidden=(20, 20), seed=seed) for seed in range(members)]
+    configs = [NFQConfig(hidden=HIDDEN, seed=seed) for seed in range(members)]
 
     def separate(threads: int) -> Callable[[], object]:
         return lambda: fit(sets[0], ACTIONS, configs[0], ITERATIONS, q=starts[0],
