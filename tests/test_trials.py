@@ -14,7 +14,9 @@ from nfqdrive.cli import app
 from nfqdrive.cli.sweep import experiment_defaults
 from nfqdrive.experiments.motor import MotorExperimentConfig
 from nfqdrive.trials import (
+    FILES,
     SUPERSEDED,
+    TRIAL_FILES,
     Trial,
     code_version,
     fingerprint,
@@ -39,6 +41,51 @@ def figures(rows):
     """What a trial produced, without its wall time."""
     return sorted((r["key"], r["status"], r.get("optimality_ratio.air"), r.get("transitions"))
                   for r in rows)
+
+
+def test_a_sweep_keeps_each_trials_controller_beside_the_table(tmp_path):
+    import json
+
+    from nfqdrive.control.nfq_controller import NFQController
+    from nfqdrive.experiments.motor import bench, setup
+    from nfqdrive.learning import Recipe
+
+    trial = Trial("motor", MOTOR, 0, TINY)
+    row = run_trials([trial], tmp_path)[0]
+    assert FILES not in row or isinstance(row[FILES], str)  # paths in the table, never bytes
+    (path,) = json.loads(read_results(tmp_path)[0][FILES])
+    assert path.startswith(f"{TRIAL_FILES}/") and path.endswith("/controller.npz")
+    controller = NFQController.load(tmp_path / path)
+    recipe = Recipe().with_overrides(nested({k: v for k, v in TINY.items()
+                                             if not k.startswith("eval_")}))
+    config = MotorExperimentConfig(recipe=recipe, eval_loads=("air",), eval_tasks=2, seed=0,
+                                   curve_seeds=0)
+    s = setup(config)
+    score, _ = bench(s.eval_loads[0], config, s).score(controller)
+    assert score["optimality_ratio"] == row["optimality_ratio.air"]  # the trial's controller
+    # a rerun under other code keeps the files of the row it supersedes
+    old_path = path.replace(code_version(), "0123456789ab")  # as if older code measured it
+    (tmp_path / path).parent.rename((tmp_path / old_path).parent)
+    write_results(tmp_path, [{**read_results(tmp_path)[0], "code": "0123456789ab",
+                              FILES: json.dumps([old_path])}])
+    again = run_trials([trial], tmp_path, rerun_stale=True)[0]
+    assert json.loads(again[FILES]) == [path] and (tmp_path / path).exists()
+    assert json.loads(read_results(tmp_path, SUPERSEDED)[0][FILES]) == [old_path]
+    assert (tmp_path / old_path).exists()
+
+
+def files_trial(settings, seed):
+    """A trial that returns the files ``settings`` names (for the file-name checks)."""
+    return {"x": 1.0, FILES: {name: b"data" for name in settings["names"]}}
+
+
+@pytest.mark.parametrize("name", ["../up.npz", "sub/file.npz", ".hidden", ""])
+def test_a_trial_file_with_a_path_in_its_name_is_an_error_row_and_writes_nothing(tmp_path,
+                                                                                  name):
+    row = run_trials([Trial("t", "test_trials:files_trial", 0, {"names": [name]})],
+                     tmp_path)[0]
+    assert row["status"] == "error" and "plain file name" in row["error"]
+    assert not (tmp_path / TRIAL_FILES).exists() and not (tmp_path.parent / "up.npz").exists()
 
 
 def test_grids_seeds_and_nested_settings():

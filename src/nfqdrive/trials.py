@@ -1,18 +1,20 @@
 """Trials over seeds and settings on local processes or a Ray cluster, into one results table.
 
 A trial is a function (named ``module:function``, so any worker can import it) called as
-``function(settings, seed) -> dict`` of figures. :func:`run_trials` runs every trial of a grid
-that the results table does not already hold as finished, on ``local`` worker processes or
-on Ray (started locally by ``ray.init()`` when no address is given, or joining a cluster at
-``address``), and writes ``results.parquet`` after every trial: one row per trial with its
-experiment, seed, every swept field, status (``ok`` or ``error`` with the error's text) and
-wall time, then the trial's figures. A failing trial is recorded, not fatal, and is run again
-next time; a finished one never is -- unless the defaults its settings override have changed
-since (a trial carries their :func:`fingerprint`; the old row stays in the table). Each row also
-records the :func:`code_version` that measured it: a finished row measured by other code is
-kept and reported (:func:`stale`), or measured again with ``rerun_stale`` (the row it replaces
-goes to ``superseded.parquet``). Sweeps may share a folder, at once too: each merges its rows
-into the table on disk under the folder's lock file, so none is lost.
+``function(settings, seed) -> dict`` of figures; its ``files`` entry, if any (file name ->
+bytes: the learned controller), is kept on disk rather than in the table (:data:`FILES`).
+:func:`run_trials` runs every trial of a grid that the results table does not already hold as
+finished, on ``local`` worker processes or on Ray (started locally by ``ray.init()`` when no
+address is given, or joining a cluster at ``address``), and writes ``results.parquet`` after
+every trial: one row per trial with its experiment, seed, every swept field, status (``ok`` or
+``error`` with the error's text) and wall time, then the trial's figures. A failing trial is
+recorded, not fatal, and is run again next time; a finished one never is -- unless the defaults
+its settings override have changed since (a trial carries their :func:`fingerprint`; the old row
+stays in the table). Each row also records the :func:`code_version` that measured it: a finished
+row measured by other code is kept and reported (:func:`stale`), or measured again with
+``rerun_stale`` (the row it replaces goes to ``superseded.parquet``). Sweeps may share a folder,
+at once too: each merges its rows into the table on disk under the folder's lock file, so none
+is lost.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import importlib
 import itertools
 import json
 import os
+import tempfile
 import textwrap
 import time
 import traceback
@@ -40,6 +43,12 @@ RESULTS = "results.parquet"
 SUPERSEDED = "superseded.parquet"
 #: The lock file a sweep holds while it rewrites its folder's tables (two sweeps may share one).
 LOCK = ".lock"
+#: A trial's figure that holds files (name -> bytes) to keep rather than a figure: the sweep
+#: writes them to ``TRIAL_FILES/<trial id>-<code version>/<name>`` under the output directory,
+#: before the row that names them (its ``files`` column, JSON, paths relative to the folder).
+FILES = "files"
+#: The folder under the output directory that holds the trials' files.
+TRIAL_FILES = "trials"
 BACKENDS = ("local", "ray")
 
 
@@ -194,12 +203,53 @@ def run_one(trial: Trial) -> dict[str, Any]:
     try:
         function: Callable = resolve(trial.function)
         figures = function(nested(trial.settings), trial.seed)
+        _check_files(figures.get(FILES, {}))
         row.update(status="ok", error="", **figures)
     except Exception as exc:  # recorded in the table, the sweep goes on
         row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                    traceback=traceback.format_exc(limit=5))
     row["wall_seconds"] = time.perf_counter() - start
     return row
+
+
+def _check_files(files: Any) -> None:
+    if not isinstance(files, dict):
+        raise TypeError(f"a trial's {FILES!r} must map file names to bytes, got {type(files)}")
+    for name, content in files.items():
+        if not isinstance(name, str) or not name or Path(name).name != name or name[0] == ".":
+            raise ValueError(f"a trial's file name must be a plain file name, got {name!r}")
+        if not isinstance(content, bytes):
+            raise TypeError(f"a trial's file {name!r} must be bytes, got {type(content)}")
+
+
+def saved_bytes(save: Callable[[Path], object], name: str) -> bytes:
+    """The bytes ``save(path)`` writes to a file called ``name`` (e.g. a controller's
+    ``save``), through a temporary folder: a trial's entry of :data:`FILES`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / name
+        save(path)
+        return path.read_bytes()
+
+
+def trial_folder(row: dict[str, Any]) -> str:
+    """Where a row's files are kept, relative to the output directory: one folder per trial
+    and code version, so a rerun under other code keeps the files of the row it supersedes."""
+    digest = hashlib.sha256(row["key"].encode()).hexdigest()[:16]
+    return f"{TRIAL_FILES}/{digest}-{row['code']}"
+
+
+def _keep_files(out_dir: Path, row: dict[str, Any]) -> None:
+    """Write the row's files (popped from it) and name them in its ``files`` column."""
+    files = row.pop(FILES, None)
+    if not files:
+        return
+    folder = out_dir / trial_folder(row)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, content in files.items():
+        tmp = folder / f".{name}.tmp"
+        tmp.write_bytes(content)
+        os.replace(tmp, folder / name)  # a crash leaves no half-written file under the name
+    row[FILES] = json.dumps(sorted(f"{trial_folder(row)}/{name}" for name in files))
 
 
 def read_results(out_dir: Path, name: str = RESULTS) -> list[dict[str, Any]]:
@@ -254,6 +304,7 @@ def run_trials(trials: list[Trial], out_dir: Path, *, backend: str = "local", wo
 
     def finished(row: dict[str, Any]) -> None:
         nonlocal done
+        _keep_files(out_dir, row)
         with _locked(out_dir):  # another sweep may write this table too: merge, lose none
             if row["key"] in again:  # the replaced measurement is kept, not lost
                 superseded = read_results(out_dir, SUPERSEDED) + [rows[row["key"]]]

@@ -25,6 +25,7 @@ from nfqdrive.experiments.reporting import fmt, write_results
 from nfqdrive.learning import LearningResult, Recipe, learn, learn_many
 from nfqdrive.plants.dc_motor import DCMotor, LoadCondition, MotorParams, resolve_load
 from nfqdrive.plants.motors import load_motor
+from nfqdrive.trials import FILES, saved_bytes
 
 #: Motors simulated side by side when evaluating (one per task of a set).
 EVAL_TASKS = 20
@@ -323,9 +324,9 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
 
 def trial(settings: dict, seed: int) -> dict:
     """One trial of ``nfqdrive sweep --experiment motor``: learn with ``settings`` (recipe
-    fields, ``nfq`` nested, plus this experiment's ``motor``, ``loads``, ``band``,
-    ``eval_loads``) at ``seed``; the optimality ratio and settled fraction on every evaluation
-    load, keyed ``optimality_ratio.<load>``, and the run's data and time."""
+    fields, ``nfq`` nested, and ``motor``, ``loads``, ``band``, ``eval_loads``) at ``seed``; the
+    optimality ratio and settled fraction on every evaluation load (``optimality_ratio.<load>``),
+    the run's data and time, and the controller under ``files``."""
     own = {f.name for f in dataclasses.fields(MotorExperimentConfig)} - {"recipe", "seed",
                                                                          "curve_seeds"}
     experiment = {k: (tuple(v) if isinstance(v, list) else v)
@@ -337,9 +338,10 @@ def trial(settings: dict, seed: int) -> dict:
     s = setup(config)
     result = learn(DCMotor(s.params, n_motors=len(s.loads), load=list(s.loads)), s.task,
                    s.recipe, seed=seed)
-    out = {"transitions": len(result.transitions),
+    out = {"transitions": len(result.transitions), "band_rad_s": s.task.band,
            "interaction_seconds": result.interaction_seconds,
-           "training_seconds": result.training_seconds, "band_rad_s": s.task.band}
+           "training_seconds": result.training_seconds,
+           FILES: {"controller.npz": saved_bytes(result.controller.save, "controller.npz")}}
     for load in s.eval_loads:
         score, _ = bench(load, config, s).score(result.controller)
         out[f"optimality_ratio.{load.name}"] = score["optimality_ratio"]

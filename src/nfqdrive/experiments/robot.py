@@ -49,6 +49,7 @@ from nfqdrive.learning import Recipe, learn, open_log, train
 from nfqdrive.learning.collection import Streams, collect_episodes, episode_targets, log_sink
 from nfqdrive.plants.dc_motor import DCMotor
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed
+from nfqdrive.trials import FILES, saved_bytes
 
 #: The bound and references' cache in the output directory (reused while the set-up holds).
 REFERENCES_FILE = "references.json"
@@ -491,7 +492,7 @@ def trial(settings: dict, seed: int) -> dict:
     """One trial of ``nfqdrive sweep --experiment robot``: random driving and offline NFQ with
     ``settings`` (recipe fields over the robot's, ``nfq`` nested, plus this experiment's
     fields) at ``seed``, scored on the evaluation chains against the robot's bound (computed
-    once per process: it does not depend on the seed)."""
+    once per process: it does not depend on the seed); the controller under ``files``."""
     own = {f.name for f in dataclasses.fields(RobotExperimentConfig)} - {"recipe", "seed"}
     experiment = {k: (tuple(v) if isinstance(v, list) else v)
                   for k, v in settings.items() if k in own}
@@ -508,10 +509,9 @@ def trial(settings: dict, seed: int) -> dict:
     learned = collect_and_train(config, params, 0.9 * refs.reach, None, lambda message: None)
     runs = [drive(learned["controller"], c, OmniRobot(params)) for c in refs.chains]
     score = score_drives(runs, refs.bounds, config.task.band, reference_kind=refs.kind)
-    model = refs.model_reference
     return {"optimality_ratio.robot": score["optimality_ratio"],
             "settled_fraction.robot": score["settled_fraction"],
-            "ratio_to_model_reference": optimality_ratio(score["steps_outside_band"],
-                                                         model["steps_outside_band"]),
-            "transitions": learned["transitions"],
-            "training_seconds": learned["training_seconds"]}
+            "ratio_to_model_reference": optimality_ratio(
+                score["steps_outside_band"], refs.model_reference["steps_outside_band"]),
+            "transitions": learned["transitions"], "training_seconds": learned["training_seconds"],
+            FILES: {"controller.npz": saved_bytes(learned["controller"].save, "controller.npz")}}
