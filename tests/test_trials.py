@@ -213,6 +213,7 @@ def test_the_sweep_command_runs_a_grid_and_draws_its_summary(tmp_path):
     assert (tmp_path / "summary.png").exists()
     summary = (tmp_path / "summary.md").read_text()
     assert "epsilon=0.1" in summary and "epsilon=0.3" in summary and "| air | 1 |" in summary
+    assert f"2 trial(s)' controllers are under {tmp_path / 'trials'}" in result.output
     write_results(tmp_path, [{**r, "code": None} for r in rows])  # from before codes were kept
     resumed = CliRunner().invoke(app, [*args, "--grid", "epsilon=0.1,0.3"])
     assert resumed.exit_code == 0, resumed.output

@@ -66,7 +66,8 @@ def sweep(
     """Run an experiment's trials over seeds and settings into one table: results.parquet holds
     one row per trial (experiment, seed, every swept field, status, optimality ratio and
     settled fraction per load, transitions, wall seconds); a failing trial is recorded and
-    the sweep goes on. Run it again to resume."""
+    the sweep goes on; each finished trial's controller is kept under OUT/trials/. Run it again
+    to resume."""
     from nfqdrive import trials as runner
 
     out_dir(out)
@@ -122,5 +123,9 @@ def sweep(
     failed = sum(row["status"] != "ok" for row in rows)
     typer.echo(f"{len(rows) - failed} of {len(rows)} trials finished; wrote "
                f"{out / 'results.parquet'}" + (f" and {plot}" if plot else ""))
+    kept = sum(bool(row.get(runner.FILES)) for row in rows)
+    if kept:
+        typer.echo(f"{kept} trial(s)' controllers are under {out / runner.TRIAL_FILES} (each row's "
+                   f"{runner.FILES!r} column names its own)")
     if failed:
         raise typer.Exit(1)
