@@ -54,7 +54,7 @@ def test_a_sweep_keeps_each_trials_controller_beside_the_table(tmp_path):
     row = run_trials([trial], tmp_path)[0]
     assert FILES not in row or isinstance(row[FILES], str)  # paths in the table, never bytes
     (path,) = json.loads(read_results(tmp_path)[0][FILES])
-    assert path.startswith(f"{TRIAL_FILES}/") and path.endswith("/controller.npz")
+    assert path.startswith(f"{TRIAL_FILES}/seed0-") and path.endswith("/controller.npz")
     controller = NFQController.load(tmp_path / path)
     recipe = Recipe().with_overrides(nested({k: v for k, v in TINY.items()
                                              if not k.startswith("eval_")}))

@@ -44,8 +44,8 @@ SUPERSEDED = "superseded.parquet"
 #: The lock file a sweep holds while it rewrites its folder's tables (two sweeps may share one).
 LOCK = ".lock"
 #: A trial's figure that holds files (name -> bytes) to keep rather than a figure: the sweep
-#: writes them to ``TRIAL_FILES/<trial id>-<code version>/<name>`` under the output directory,
-#: before the row that names them (its ``files`` column, JSON, paths relative to the folder).
+#: writes them into the row's :func:`trial_folder` under the output directory, before the row
+#: that names them (its ``files`` column, JSON, paths relative to the output directory).
 FILES = "files"
 #: The folder under the output directory that holds the trials' files.
 TRIAL_FILES = "trials"
@@ -233,9 +233,10 @@ def saved_bytes(save: Callable[[Path], object], name: str) -> bytes:
 
 def trial_folder(row: dict[str, Any]) -> str:
     """Where a row's files are kept, relative to the output directory: one folder per trial
-    and code version, so a rerun under other code keeps the files of the row it supersedes."""
+    and code version (``seed<S>-<hash of the trial's key>-<code version>``), so a rerun under
+    other code keeps the files of the row it supersedes."""
     digest = hashlib.sha256(row["key"].encode()).hexdigest()[:16]
-    return f"{TRIAL_FILES}/{digest}-{row['code']}"
+    return f"{TRIAL_FILES}/seed{row['seed']}-{digest}-{row['code']}"
 
 
 def _keep_files(out_dir: Path, row: dict[str, Any]) -> None:
