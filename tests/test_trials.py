@@ -52,7 +52,7 @@ def test_a_sweep_keeps_each_trials_controller_beside_the_table(tmp_path):
 
     trial = Trial("motor", MOTOR, 0, TINY)
     row = run_trials([trial], tmp_path)[0]
-    assert FILES not in row or isinstance(row[FILES], str)  # paths in the table, never bytes
+    assert isinstance(row[FILES], str)  # paths in the table, never bytes
     (path,) = json.loads(read_results(tmp_path)[0][FILES])
     assert path.startswith(f"{TRIAL_FILES}/seed0-") and path.endswith("/controller.npz")
     controller = NFQController.load(tmp_path / path)

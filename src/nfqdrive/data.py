@@ -163,7 +163,7 @@ class TransitionLog:
             }
         self.header = header
         self.path.mkdir(parents=True, exist_ok=True)
-        _atomic_write_bytes(self.path / HEADER_FILE, json.dumps(header, indent=1).encode(),
+        atomic_write_bytes(self.path / HEADER_FILE, json.dumps(header, indent=1).encode(),
                             self.fsync)
         self.schema = _schema(self.state_names, av.shape[1]).with_metadata(
             {SCHEMA_KEY: json.dumps(header).encode()}
@@ -265,7 +265,7 @@ class TransitionLog:
         self._raise_pending()
         with self._write_lock:
             self.header["metadata"] = {**self.header.get("metadata", {}), **_json_dict(changes)}
-            _atomic_write_bytes(self.path / HEADER_FILE,
+            atomic_write_bytes(self.path / HEADER_FILE,
                                 json.dumps(self.header, indent=1).encode(), self.fsync)
             self.schema = self.schema.with_metadata({SCHEMA_KEY: json.dumps(self.header).encode()})
 
@@ -585,7 +585,9 @@ def _versions() -> dict[str, str]:
             "python": platform.python_version()}
 
 
-def _atomic_write_bytes(path: Path, data: bytes, fsync: bool) -> None:
+def atomic_write_bytes(path: Path, data: bytes, fsync: bool) -> None:
+    """Write ``data`` to ``path`` through a temporary name and a rename, so a crash never
+    leaves a half-written file under ``path``; with ``fsync`` also flushed to the disk."""
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as f:
         f.write(data)

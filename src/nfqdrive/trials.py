@@ -222,13 +222,13 @@ def _check_files(files: Any) -> None:
             raise TypeError(f"a trial's file {name!r} must be bytes, got {type(content)}")
 
 
-def saved_bytes(save: Callable[[Path], object], name: str) -> bytes:
-    """The bytes ``save(path)`` writes to a file called ``name`` (e.g. a controller's
-    ``save``), through a temporary folder: a trial's entry of :data:`FILES`."""
+def controller_files(controller: Any) -> dict[str, bytes]:
+    """A trial's :data:`FILES` entry for its learned controller: ``controller.npz``, the bytes
+    its ``save(path)`` writes (through a temporary folder)."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / name
-        save(path)
-        return path.read_bytes()
+        path = Path(tmp) / "controller.npz"
+        controller.save(path)
+        return {path.name: path.read_bytes()}
 
 
 def trial_folder(row: dict[str, Any]) -> str:
@@ -244,13 +244,13 @@ def _keep_files(out_dir: Path, row: dict[str, Any]) -> None:
     files = row.pop(FILES, None)
     if not files:
         return
-    folder = out_dir / trial_folder(row)
-    folder.mkdir(parents=True, exist_ok=True)
+    from nfqdrive.data import atomic_write_bytes  # lazily, as pyarrow is: data imports it
+
+    folder = trial_folder(row)
+    (out_dir / folder).mkdir(parents=True, exist_ok=True)
     for name, content in files.items():
-        tmp = folder / f".{name}.tmp"
-        tmp.write_bytes(content)
-        os.replace(tmp, folder / name)  # a crash leaves no half-written file under the name
-    row[FILES] = json.dumps(sorted(f"{trial_folder(row)}/{name}" for name in files))
+        atomic_write_bytes(out_dir / folder / name, content, fsync=False)
+    row[FILES] = json.dumps(sorted(f"{folder}/{name}" for name in files))
 
 
 def read_results(out_dir: Path, name: str = RESULTS) -> list[dict[str, Any]]:

@@ -25,7 +25,7 @@ from nfqdrive.experiments.reporting import fmt, write_results
 from nfqdrive.learning import LearningResult, Recipe, learn, learn_many
 from nfqdrive.plants.dc_motor import DCMotor, LoadCondition, MotorParams, resolve_load
 from nfqdrive.plants.motors import load_motor
-from nfqdrive.trials import FILES, saved_bytes
+from nfqdrive.trials import FILES, controller_files
 
 #: Motors simulated side by side when evaluating (one per task of a set).
 EVAL_TASKS = 20
@@ -341,7 +341,7 @@ def trial(settings: dict, seed: int) -> dict:
     out = {"transitions": len(result.transitions), "band_rad_s": s.task.band,
            "interaction_seconds": result.interaction_seconds,
            "training_seconds": result.training_seconds,
-           FILES: {"controller.npz": saved_bytes(result.controller.save, "controller.npz")}}
+           FILES: controller_files(result.controller)}
     for load in s.eval_loads:
         score, _ = bench(load, config, s).score(result.controller)
         out[f"optimality_ratio.{load.name}"] = score["optimality_ratio"]

@@ -49,7 +49,7 @@ from nfqdrive.learning import Recipe, learn, open_log, train
 from nfqdrive.learning.collection import Streams, collect_episodes, episode_targets, log_sink
 from nfqdrive.plants.dc_motor import DCMotor
 from nfqdrive.plants.omni_robot import OmniRobot, RobotParams, reachable_speed
-from nfqdrive.trials import FILES, saved_bytes
+from nfqdrive.trials import FILES, controller_files
 
 #: The bound and references' cache in the output directory (reused while the set-up holds).
 REFERENCES_FILE = "references.json"
@@ -514,4 +514,4 @@ def trial(settings: dict, seed: int) -> dict:
             "ratio_to_model_reference": optimality_ratio(
                 score["steps_outside_band"], refs.model_reference["steps_outside_band"]),
             "transitions": learned["transitions"], "training_seconds": learned["training_seconds"],
-            FILES: {"controller.npz": saved_bytes(learned["controller"].save, "controller.npz")}}
+            FILES: controller_files(learned["controller"])}
