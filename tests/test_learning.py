@@ -24,7 +24,13 @@ from nfqdrive.learning.collection import (
     open_log,
 )
 from nfqdrive.learning.growing_batch import learn_many
-from nfqdrive.learning.patterns import relabel, spread_equivalent_actions, start_network
+from nfqdrive.learning.offline import fit_networks, member_seeds
+from nfqdrive.learning.patterns import (
+    data_magnitudes,
+    relabel,
+    spread_equivalent_actions,
+    start_network,
+)
 from nfqdrive.nfq import NFQConfig, Transitions
 from nfqdrive.plants.dc_motor import DCMotor
 from user_plants import FirstOrderMotor
@@ -251,6 +257,54 @@ def test_average_last_averages_the_newest_q_functions_and_leaves_collection_alon
     qs = [q for _, q in plain.snapshots]
     np.testing.assert_allclose(averaged.controller.q(states),
                                (qs[-1](states) + qs[-2](states)) / 2, rtol=1e-10, atol=1e-12)
+
+
+def test_final_networks_join_the_controller_without_changing_the_data():
+    """The networks trained after the last episode leave collection as it was; the
+    controller is the mean of the growing batch's last calls and theirs, each fitted by
+    offline training's own code (fit_networks) from seeds spawned from the run's."""
+    recipe = TINY.with_overrides({"average_last": 2, "offline_iterations": 4})
+    plain = learn(DCMotor(), SpeedTaskConfig(), recipe, seed=2)
+    joined = learn(DCMotor(), SpeedTaskConfig(), recipe.with_overrides({"final_networks": 2}),
+                   seed=2)
+    np.testing.assert_array_equal(joined.transitions.states, plain.transitions.states)
+    assert len(joined.snapshots) == len(plain.snapshots)
+    states = plain.transitions.states[:200]
+    np.testing.assert_allclose(joined.snapshots[-1][1](states), joined.controller.q(states))
+    seeds = member_seeds(2, 3)
+    assert seeds[0] == 2 and len(set(seeds)) == 3 and seeds == member_seeds(2, 3)
+    ident = plain.identification
+    fitted = fit_networks(plain.transitions, plain.controller.task, recipe, seeds[1:],
+                          cycle_time=0.033,
+                          target_limit=recipe.target_fraction * ident.reachable_speed,
+                          input_magnitudes=ident.input_magnitudes(plain.controller.task),
+                          time_constant=ident.time_constant, iterations=4)
+    assert len(fitted.newest) == 4  # two networks, each its last two calls
+    # six Q-functions in one mean: the growing batch's last two calls and the four
+    expected = (2 * plain.controller.q(states) + sum(q(states) for q in fitted.newest)) / 6
+    np.testing.assert_allclose(joined.controller.q(states), expected, rtol=1e-6, atol=1e-9)
+    assert not np.allclose(joined.controller.q(states), plain.controller.q(states))
+    with pytest.raises(ValueError, match="final_networks"):
+        Recipe(final_networks=-1)
+
+
+def test_offline_training_averages_its_final_networks():
+    """``train`` with final_networks k averages k + 1 networks, the first the one it trains
+    alone (the run's seed)."""
+    transitions = learn(DCMotor(), SpeedTaskConfig(), TINY, seed=4).transitions
+    recipe = TINY.with_overrides({"offline_iterations": 4, "average_last": 1})
+    kwargs = {"cycle_time": 0.033, "target_limit": 90.0, "seed": 4}
+    alone = train(transitions, SpeedTaskConfig(), recipe, **kwargs)
+    three = train(transitions, SpeedTaskConfig(), recipe.with_overrides({"final_networks": 2}),
+                  **kwargs)
+    states = transitions.states[:100]
+    task = SpeedTask(recipe.learning_task(SpeedTaskConfig()))
+    others = fit_networks(transitions, task, recipe, member_seeds(4, 3)[1:], cycle_time=0.033,
+                          target_limit=90.0, input_magnitudes=data_magnitudes(transitions),
+                          time_constant=0.0, iterations=4)
+    expected = (alone.controller.q(states) + sum(q(states) for q in others.newest)) / 3
+    np.testing.assert_allclose(three.controller.q(states), expected, rtol=1e-6, atol=1e-9)
+    assert three.patterns == alone.patterns
 
 
 def test_the_growing_batch_learns_on_a_plant_that_is_not_a_dc_motor():

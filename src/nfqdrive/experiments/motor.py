@@ -284,7 +284,8 @@ def render_report(metrics: dict, config: MotorExperimentConfig, s: Setup, paths:
         f"transition ({r.relabel_near_fraction:.0%} near the recorded speed).", "",
         "- network: " + "-".join(str(n) for n in (5, *r.nfq.hidden, 1)) + " sigmoid over ("
         + ", ".join((*s.task.state_names, "dU)")) + (f", the controller averaging the last "
-        f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else ""),
+        f"{r.average_last} NFQ calls' Q-functions" if r.average_last > 1 else "")
+        + f" and {r.final_networks} networks fitted afresh to all data" * (r.final_networks > 0),
         f"- training targets within +-{r.target_fraction:.0%} of the reachable speed "
         f"({r.low_target_share:.0%} of the episodes within +-20 % of that); cost {cost}, "
         "charged on the state each action leads to"
@@ -340,8 +341,7 @@ def trial(settings: dict, seed: int) -> dict:
                    s.recipe, seed=seed)
     out = {"transitions": len(result.transitions), "band_rad_s": s.task.band,
            "interaction_seconds": result.interaction_seconds,
-           "training_seconds": result.training_seconds,
-           FILES: controller_files(result.controller)}
+           "training_seconds": result.training_seconds, FILES: controller_files(result.controller)}
     for load in s.eval_loads:
         score, _ = bench(load, config, s).score(result.controller)
         out[f"optimality_ratio.{load.name}"] = score["optimality_ratio"]

@@ -8,7 +8,10 @@ holds a new random target per motor for ``episode_seconds`` and acts epsilon-gre
 plant runs on between episodes as a real one would; after every ``episodes_per_fit`` episodes
 NFQ runs on all patterns so far (each recorded transition plus its relabelled copies, fixed
 once made) for ``iterations_per_fit`` iterations, warm-started from the last Q-function. The
-controller is the average of the last ``average_last`` calls' Q-functions.
+controller is the average of the last ``average_last`` calls' Q-functions, and of the
+``final_networks`` networks trained afresh on all the run's data after its last episode
+(:func:`~nfqdrive.learning.offline.fit_networks`: an average over fits whose errors are their
+own, where the calls of one run share theirs).
 """
 
 from __future__ import annotations
@@ -19,12 +22,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from nfqdrive import episodes as episodes_lib
 from nfqdrive.control.nfq_controller import NFQController
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.episodes import Start, Trajectory
 from nfqdrive.learning import collection
 from nfqdrive.learning.identify import Identification, identify
+from nfqdrive.learning.offline import fit_networks, member_seeds
 from nfqdrive.learning.patterns import relabel, silent_copy, start_network
 from nfqdrive.learning.recipe import Recipe
 from nfqdrive.nfq import QFunction, Transitions
@@ -126,6 +132,8 @@ class GrowingBatch:
             collection.log_sink(self.log, first_cycle=0, episode_cycles=self.cycles)(measured, 0)
         self.start: Start | None = ident.trajectory.end
         self.recorded: list[Transitions] = []
+        self.row_limits: list[np.ndarray] = []  # each recorded row's target range, rad/s
+        self.final_fitted = False  # the final networks are trained once, by result()
         self.patterns: list[Transitions] = []  # recorded plus relabelled copies, fixed once made
         self.pieces: list[Trajectory] = [ident.trajectory]
         self.snapshots: list[tuple[int, QFunction]] = []
@@ -150,6 +158,7 @@ class GrowingBatch:
     def _record(self, made: episodes_lib.MadeTransitions) -> None:
         if made.transitions is not None:
             self.recorded.append(made.transitions)
+            self.row_limits.append(self.limits[made.motor])
             self.patterns.append(relabel(made.transitions, self.task,
                                          self.recipe.relabel_targets, self.streams.patterns,
                                          near_fraction=self.recipe.relabel_near_fraction,
@@ -201,10 +210,24 @@ class GrowingBatch:
             raise RuntimeError("learning recorded no valid transition: every cycle was lost "
                                "(see the plant's fault counters)")
         final = self.snapshots[-1][1] if self.snapshots else self.q0
+        transitions = Transitions.concatenate(self.recorded)
+        if self.recipe.final_networks and self.snapshots and not self.final_fitted:
+            self.final_fitted = True
+            fitted = fit_networks(
+                transitions, self.task, self.recipe,
+                member_seeds(self.seed, 1 + self.recipe.final_networks)[1:],
+                cycle_time=self.cycle_time, target_limit=np.concatenate(self.row_limits),
+                input_magnitudes=self.identification.input_magnitudes(self.task),
+                time_constant=self.identification.time_constant,
+                iterations=self.recipe.offline_iterations)
+            self.training_seconds += fitted.seconds
+            final = QFunction.average([*self.newest, *fitted.newest])
+            # the curve's last point is the controller returned (the same data)
+            self.snapshots[-1] = (self.snapshots[-1][0], final)
         trajectory = Trajectory.concatenate(self.pieces)
         return LearningResult(
             controller=NFQController(final, self.task),
-            transitions=Transitions.concatenate(self.recorded),
+            transitions=transitions,
             interaction_seconds=trajectory.decisions * self.cycle_time,
             training_seconds=self.training_seconds,
             snapshots=self.snapshots,

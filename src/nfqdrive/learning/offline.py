@@ -5,7 +5,9 @@ recipe's task and joined by its relabelled copies; NFQ then runs ``offline_itera
 iterations in calls of ``iterations_per_fit``, warm-started from a random network whose input
 scaling follows the log's identification (else the data, by the identification's rule:
 :func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose output starts silent, as the
-growing batch's does; the controller averages the last ``average_last`` calls' Q-functions.
+growing batch's does; the controller averages the last ``average_last`` calls' Q-functions,
+over 1 + ``final_networks`` networks trained so side by side, each from its own random network
+and relabelled targets.
 """
 
 from __future__ import annotations
@@ -125,7 +127,8 @@ def train(
         cycle_time: The cycle time the transitions were recorded at, s (sets the discount).
         target_limit: Relabelled targets are drawn within +- this, rad/s (the collection's
             target range): one for all rows, or one per row (:meth:`LogTask.row_limits`).
-        seed: Seeds relabelling and the network.
+        seed: Seeds relabelling and the network (the further networks of
+            ``recipe.final_networks`` from seeds spawned from it: :func:`member_seeds`).
         iterations: NFQ iterations (default ``recipe.offline_iterations``).
         input_magnitudes: The network's nominal input magnitudes (I [A], U, E [rad/s],
             w [rad/s], dU); default: from the data.
@@ -133,12 +136,9 @@ def train(
             longer: :meth:`Recipe.horizon`); 0: the recipe's ``discount_horizon``.
         progress: Called as ``progress(iterations_done, iterations)`` after every call.
     """
-    from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
-
     total = recipe.offline_iterations if iterations is None else int(iterations)
     if total < 1:
         raise ValueError(f"iterations must be >= 1, got {total}")
-    streams = Streams.from_seed(seed)
     learning_task = SpeedTask(recipe.learning_task(task))
     if transitions.state_dim != 4:
         raise ValueError(f"the speed task's transitions have 4 state columns (I, U, E, w), got "
@@ -146,28 +146,75 @@ def train(
     if int(transitions.actions.max()) >= learning_task.n_actions:
         raise ValueError(f"action index {int(transitions.actions.max())} outside the task's "
                          f"{learning_task.n_actions} actions")
-    patterns = relabel(transitions, learning_task, recipe.relabel_targets, streams.patterns,
-                       near_fraction=recipe.relabel_near_fraction, limit=target_limit)
-    config = recipe.nfq_config(cycle_time, seed, time_constant)
     magnitudes = (data_magnitudes(transitions) if input_magnitudes is None
                   else np.asarray(input_magnitudes, dtype=float))
+    fitted = fit_networks(transitions, learning_task, recipe,
+                          member_seeds(seed, 1 + recipe.final_networks),
+                          cycle_time=cycle_time, target_limit=target_limit,
+                          input_magnitudes=magnitudes, time_constant=time_constant,
+                          iterations=total, progress=progress)
+    return TrainingResult(NFQController(fitted.snapshots[-1][1], learning_task),
+                          fitted.patterns, fitted.seconds, fitted.snapshots)
+
+
+def member_seeds(seed: int, count: int) -> list[int]:
+    """Seeds of a run's ``count`` independently trained networks: the run's ``seed`` first
+    (so one network trains exactly as it always did), then seeds spawned from it."""
+    Streams.from_seed(seed)  # the same check of the seed as every stream's
+    spawned = np.random.SeedSequence(int(seed)).spawn(max(0, count - 1))
+    return [seed, *(int(s.generate_state(1)[0]) for s in spawned)]
+
+
+@dataclass
+class FittedNetworks:
+    """What :func:`fit_networks` produced."""
+
+    newest: list[QFunction]
+    """Every network's last ``average_last`` calls' Q-functions, network by network."""
+    snapshots: list[tuple[int, QFunction]]
+    """(iterations so far, the average over every network) after every NFQ call."""
+    patterns: int
+    """Patterns per NFQ iteration of one network."""
+    seconds: float
+    """Wall time spent in NFQ, s."""
+
+
+def fit_networks(transitions: Transitions, learning_task: SpeedTask, recipe: Recipe,
+                 seeds: list[int], *, cycle_time: float, target_limit: float | np.ndarray,
+                 input_magnitudes: np.ndarray, time_constant: float, iterations: int,
+                 progress: Callable[[int, int], None] | None = None) -> FittedNetworks:
+    """Train one network per seed on ``transitions`` from its own silent random network, each
+    with its own relabelled targets, in calls of ``recipe.iterations_per_fit`` iterations (all
+    networks of a call in one batched pass); each network's controller averages its last
+    ``recipe.average_last`` calls."""
+    from nfqdrive.nfq import fit, fit_many  # PyTorch only when training
+
+    streams = [Streams.from_seed(s) for s in seeds]
+    patterns = [relabel(transitions, learning_task, recipe.relabel_targets, stream.patterns,
+                        near_fraction=recipe.relabel_near_fraction, limit=target_limit)
+                for stream in streams]
+    configs = [recipe.nfq_config(cycle_time, s, time_constant) for s in seeds]
     # as in the growing batch, the first targets bootstrap from ~0, not from the random
     # network's arbitrary outputs (~0.5, a bias that 30 iterations do not wash out)
-    q = silent_copy(start_network(learning_task, recipe, streams.network_seed, magnitudes),
-                    config.target_scale)
-    newest: list[QFunction] = []
+    qs = [silent_copy(start_network(learning_task, recipe, stream.network_seed,
+                                    input_magnitudes), config.target_scale)
+          for stream, config in zip(streams, configs, strict=True)]
+    newest: list[list[QFunction]] = [[] for _ in seeds]
     snapshots: list[tuple[int, QFunction]] = []
     seconds = 0.0
     done = 0
-    while done < total:
-        step = min(recipe.iterations_per_fit, total - done)
+    while done < iterations:
+        step = min(recipe.iterations_per_fit, iterations - done)
         clock = time.perf_counter()
-        q = fit(patterns, learning_task.action_values, config, step, q=q)
+        if len(qs) == 1:
+            qs = [fit(patterns[0], learning_task.action_values, configs[0], step, q=qs[0])]
+        else:
+            qs = fit_many(patterns, learning_task.action_values, configs, step, q=qs)
         seconds += time.perf_counter() - clock
         done += step
-        newest = [*newest, q][-recipe.average_last:]
-        snapshots.append((done, QFunction.average(newest)))
+        newest = [[*kept, q][-recipe.average_last:] for kept, q in zip(newest, qs, strict=True)]
+        snapshots.append((done, QFunction.average([q for kept in newest for q in kept])))
         if progress is not None:
-            progress(done, total)
-    return TrainingResult(NFQController(snapshots[-1][1], learning_task), len(patterns),
-                          seconds, snapshots)
+            progress(done, iterations)
+    return FittedNetworks([q for kept in newest for q in kept], snapshots, len(patterns[0]),
+                          seconds)

@@ -74,6 +74,14 @@ class Recipe:
     """The controller averages the Q-functions of the last this many NFQ calls
     (:meth:`~nfqdrive.nfq.QFunction.average`: one network, this many times as wide);
     collection acts on the newest. 1 = the newest alone (the paper)."""
+    final_networks: int = 0
+    """Networks trained afresh on all of a run's data once its last episode is over, each
+    from its own silent random network for :attr:`offline_iterations` (as ``nfqdrive train``
+    trains one), with its own relabelled targets; the controller averages them with the
+    growing batch's last calls. They cost training time, no interaction. Offline training
+    (:func:`~nfqdrive.learning.train`) likewise averages 1 + this many networks. The
+    controller is one network (1 + this) times as wide as :attr:`average_last` makes it, and
+    its evaluation per cycle costs as much more. 0 = the growing batch's alone."""
     discount_horizon: float = PAPER_CYCLE_TIME / -math.log(0.95)
     """Time constant of the discount, s: gamma per cycle = exp(-cycle_time / this), which is
     the paper's 0.95 at 33 ms (0.643 s); a slow drive's is longer
@@ -101,10 +109,10 @@ class Recipe:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"Recipe.{name} must be an int >= 1, got {value!r}")
-        if isinstance(self.relabel_targets, bool) or not isinstance(self.relabel_targets, int) \
-                or self.relabel_targets < 0:
-            raise ValueError(f"Recipe.relabel_targets must be an int >= 0, got "
-                             f"{self.relabel_targets!r}")
+        for name in ("relabel_targets", "final_networks"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"Recipe.{name} must be an int >= 0, got {value!r}")
         for name, low, high in (("epsilon", 0.0, 1.0), ("low_target_share", 0.0, 1.0),
                                 ("relabel_near_fraction", 0.0, 1.0)):
             value = getattr(self, name)
