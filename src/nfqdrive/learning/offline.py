@@ -5,9 +5,9 @@ recipe's task and joined by its relabelled copies; NFQ then runs ``offline_itera
 iterations in calls of ``iterations_per_fit``, warm-started from a random network whose input
 scaling follows the log's identification (else the data, by the identification's rule:
 :func:`~nfqdrive.learning.patterns.data_magnitudes`) and whose output starts silent, as the
-growing batch's does; the controller averages the last ``average_last`` calls' Q-functions,
-over 1 + ``final_networks`` networks trained so side by side, each from its own random network
-and relabelled targets.
+growing batch's does; the controller averages the last ``average_last`` calls' Q-functions
+of this network and of the recipe's ``final_networks`` more, trained alongside it the same way,
+each from its own random network and relabelled targets (:func:`fit_networks`).
 """
 
 from __future__ import annotations
