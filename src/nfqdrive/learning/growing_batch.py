@@ -133,7 +133,6 @@ class GrowingBatch:
         self.start: Start | None = ident.trajectory.end
         self.recorded: list[Transitions] = []
         self.row_limits: list[np.ndarray] = []  # each recorded row's target range, rad/s
-        self.final_fitted = False  # the final networks are trained once, by result()
         self.patterns: list[Transitions] = []  # recorded plus relabelled copies, fixed once made
         self.pieces: list[Trajectory] = [ident.trajectory]
         self.snapshots: list[tuple[int, QFunction]] = []
@@ -189,7 +188,8 @@ class GrowingBatch:
 
     def refit(self, q: QFunction, seconds: float) -> None:
         """Take NFQ's new Q-function (``seconds`` of training wall time): the next round acts
-        on it, and the controller averages it with the previous calls'."""
+        on it, and the controller averages it with the previous calls' (after the run's last
+        call with the final networks' too: :attr:`Recipe.final_networks`)."""
         self.trained = q
         self.training_seconds += seconds
         self.newest = [*self.newest, q][-self.recipe.average_last:]
@@ -197,6 +197,22 @@ class GrowingBatch:
                                QFunction.average(self.newest)))
         self.controller = NFQController(q, self.task, epsilon=self.recipe.epsilon,
                                         rng=self.streams.exploration)
+        if self.done and self.recipe.final_networks:
+            self._fit_final_networks()
+
+    def _fit_final_networks(self) -> None:
+        """After the last call: fit ``final_networks`` more networks to all the run's data and
+        make the last snapshot (the controller returned) their mean with the last calls'."""
+        fitted = fit_networks(
+            Transitions.concatenate(self.recorded), self.task, self.recipe,
+            member_seeds(self.seed, 1 + self.recipe.final_networks)[1:],
+            cycle_time=self.cycle_time, target_limit=np.concatenate(self.row_limits),
+            input_magnitudes=self.identification.input_magnitudes(self.task),
+            time_constant=self.identification.time_constant,
+            iterations=self.recipe.offline_iterations)
+        self.training_seconds += fitted.seconds
+        self.snapshots[-1] = (self.snapshots[-1][0],
+                              QFunction.average([*self.newest, *fitted.newest]))
 
     def close(self) -> None:
         """Close the transition log (everything recorded is on disk)."""
@@ -210,24 +226,10 @@ class GrowingBatch:
             raise RuntimeError("learning recorded no valid transition: every cycle was lost "
                                "(see the plant's fault counters)")
         final = self.snapshots[-1][1] if self.snapshots else self.q0
-        transitions = Transitions.concatenate(self.recorded)
-        if self.recipe.final_networks and self.snapshots and not self.final_fitted:
-            self.final_fitted = True
-            fitted = fit_networks(
-                transitions, self.task, self.recipe,
-                member_seeds(self.seed, 1 + self.recipe.final_networks)[1:],
-                cycle_time=self.cycle_time, target_limit=np.concatenate(self.row_limits),
-                input_magnitudes=self.identification.input_magnitudes(self.task),
-                time_constant=self.identification.time_constant,
-                iterations=self.recipe.offline_iterations)
-            self.training_seconds += fitted.seconds
-            final = QFunction.average([*self.newest, *fitted.newest])
-            # the curve's last point is the controller returned (the same data)
-            self.snapshots[-1] = (self.snapshots[-1][0], final)
         trajectory = Trajectory.concatenate(self.pieces)
         return LearningResult(
             controller=NFQController(final, self.task),
-            transitions=transitions,
+            transitions=Transitions.concatenate(self.recorded),
             interaction_seconds=trajectory.decisions * self.cycle_time,
             training_seconds=self.training_seconds,
             snapshots=self.snapshots,
