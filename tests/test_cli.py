@@ -47,7 +47,7 @@ def test_command_line_loads_without_pytorch():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
-def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn(tmp_path):
+def test_several_loads_learn_on_the_load_estimate_through_collect_train_and_learn(tmp_path):
     """The user's pooled-load path picks the load signal `nfqdrive motor` does."""
     from nfqdrive.control.nfq_controller import NFQController
     from nfqdrive.data import read_log
@@ -61,18 +61,20 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
                                  "--config", str(config), "--quiet"])
     assert result.exit_code == 0, result.output
     learned = NFQController.load(tmp_path / "run" / "controller.npz")
-    assert learned.task.config.load_signal == "speed_change"
+    assert learned.task.config.load_signal == "load_estimate"
+    # its zero is the identification's mean over the three loads (A per rad/s per cycle)
+    assert learned.task.config.load_prior > 0
     log = tmp_path / "log.parquet"
     result = runner.invoke(app, ["collect", *pooled, "--fast", "--episodes", "2", "--cycles",
                                  "100", "--out", str(log), "--quiet"])
     assert result.exit_code == 0, result.output
-    assert read_log(log).state_names[0] == "speed_change"
+    assert read_log(log).state_names[0] == "load_estimate"
     limits = read_log(log).metadata["target_limits_rad_s"]
     assert len(set(limits)) == 3 and limits[0] > limits[2]  # the free wheel reaches further
     result = runner.invoke(app, ["train", str(log), "--out", str(tmp_path / "c.npz"),
                                  "--config", str(config), "--iterations", "2", "--quiet"])
     assert result.exit_code == 0, result.output
-    assert NFQController.load(tmp_path / "c.npz").task.config.speed_change_input
+    assert NFQController.load(tmp_path / "c.npz").task.config.load_signal == "load_estimate"
     result = runner.invoke(app, ["collect", "--plant", "sim", "--fast", "--load-signal",
                                  "speed_change", "--out", str(tmp_path / "one.parquet"),
                                  "--episodes", "2", "--cycles", "100", "--quiet"])
@@ -83,7 +85,7 @@ def test_several_loads_learn_on_the_speed_change_through_collect_train_and_learn
     assert result.exit_code == 2 and "learned on the load signal" in result.output
     result = runner.invoke(app, ["learn", "--plant", "sim", "--load-signal", "torque",
                                  "--out", str(tmp_path / "bad")])
-    assert result.exit_code == 2 and "speed-change" in result.output
+    assert result.exit_code == 2 and "load-estimate" in result.output
 
 
 def test_learn_on_a_simulated_preset_gives_the_controller_nfqdrive_motor_gives(tmp_path):

@@ -193,7 +193,7 @@ def test_the_speed_change_load_signal_is_0_after_reset_then_the_change_per_decis
     assert ctl.last_states[:, 0].tolist() == [0.0, 0.0]
     paper = SpeedTask()
     assert paper.state(Reading(current=np.array([7.0]), speed=np.array([3.0])), np.zeros(1),
-                       np.zeros(1), np.array([1.0]))[0, 0] == 7.0
+                       np.zeros(1))[0, 0] == 7.0
 
 
 def test_a_version_1_file_on_the_raw_speed_change_is_refused_one_on_the_current_read(tmp_path):

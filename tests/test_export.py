@@ -25,6 +25,12 @@ import typer
 from typer.testing import CliRunner
 
 from nfqdrive.cli.export import register
+from nfqdrive.control.load_estimate import (
+    CHANGE_BANDS,
+    FORGETTING,
+    HELD_SMOOTHING,
+    LoadEstimator,
+)
 from nfqdrive.control.nfq_controller import (
     CONTROLLER_KIND,
     CONTROLLER_VERSION,
@@ -455,19 +461,21 @@ SPEED_CHANGE_KINDS = ["tanh-linear", "sigmoid"]
 RESETS = {52: 0.3, 202: -0.5}
 
 
+def _random_controller(task: SpeedTask, kind: str, seeds: dict[str, int],
+                       scale: np.ndarray) -> NFQController:
+    """A random network of ``kind`` (SPEED_CHANGE_KINDS) as a controller of ``task``."""
+    hidden, hidden_act, out_act = {"tanh-linear": ((16, 8), "tanh", "linear"),
+                                   "sigmoid": ((8,), "sigmoid", "sigmoid")}[kind]
+    q = _random_q(task, np.random.default_rng(seeds[kind]), hidden, hidden_act, out_act,
+                  input_scale=scale)
+    return NFQController(q, task)
+
+
 def _make_speed_change(kind: str) -> NFQController:
     task = SpeedTask(SpeedTaskConfig(load_signal="speed_change"))
     # input scale 1/2 (rad/s per cycle)^-1 on state[0]: speed changes are a few rad/s per cycle
-    scale = 1.0 / np.array([2.0, 0.5, 50.0, 50.0, 0.15])
-    if kind == "tanh-linear":
-        q = _random_q(task, np.random.default_rng(5), (16, 8), "tanh", "linear",
-                      input_scale=scale)
-    elif kind == "sigmoid":
-        q = _random_q(task, np.random.default_rng(1), (8,), "sigmoid", "sigmoid",
-                      input_scale=scale)
-    else:
-        raise ValueError(kind)
-    return NFQController(q, task)
+    return _random_controller(task, kind, {"tanh-linear": 5, "sigmoid": 1},
+                              1.0 / np.array([2.0, 0.5, 50.0, 50.0, 0.15]))
 
 
 @pytest.fixture(scope="module", params=SPEED_CHANGE_KINDS)
@@ -500,7 +508,7 @@ def test_speed_change_run_exercises_state0(speed_change_ctl, speed_change_run):
     for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
         if t in RESETS:
             # the speed change the first decision after a reset would see without the reset
-            stale = compress_speed_change(speed - ctl.previous_speed[0], band)
+            stale = compress_speed_change(speed - readings[t - 1, 1], band)
             ctl.reset(np.array([RESETS[t]]))
             s = np.array([[stale, ctl.u[0], target - speed, speed]])
             assert ctl.q.greedy(s)[0] != ref_a[t], f"reset at cycle {t} not exercised"
@@ -636,6 +644,130 @@ def test_onnx_current_metadata(tmp_path):
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["load_signal"] == "current"
     assert meta["state_layout"].startswith("current [A], u [normalised]")
+
+
+# --------------------------------------------------------------------------- load estimate
+# Controllers whose state[0] is the load estimate less its prior (load_estimate.py): the
+# exports keep the estimator's memory themselves, across the run and cleared at reset.
+LOAD_PRIOR = 0.05  # A per rad/s per cycle, near what the recorded run's motor model reads
+
+
+def _make_load_estimate(kind: str) -> NFQController:
+    task = SpeedTask(SpeedTaskConfig(load_signal="load_estimate", load_prior=LOAD_PRIOR))
+    # input scale 1/0.003 on state[0]: the recorded run moves the estimate by ~0.01
+    return _random_controller(task, kind, {"tanh-linear": 7, "sigmoid": 4},
+                              1.0 / np.array([0.003, 0.5, 50.0, 50.0, 0.15]))
+
+
+@pytest.fixture(scope="module", params=SPEED_CHANGE_KINDS)
+def load_estimate_ctl(request) -> NFQController:
+    return _make_load_estimate(request.param)
+
+
+@pytest.fixture(scope="module")
+def load_estimate_run(load_estimate_ctl):
+    return _record(load_estimate_ctl, resets=RESETS)
+
+
+def test_load_estimate_run_exercises_state0(load_estimate_ctl, load_estimate_run):
+    """The recorded run catches a wrong state[0]: the current, 0, or an estimate not
+    cleared by reset would each change actions the exports are compared on."""
+    readings, targets, ref_a, _ = load_estimate_run
+    ctl = load_estimate_ctl
+    ctl.reset(np.zeros(1))
+    kept_over_resets = LoadEstimator(LOAD_PRIOR, ctl.task.config.band)
+    kept_over_resets.reset(1)
+    with_current = with_zero = with_stale = 0
+    for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            ctl.reset(np.array([RESETS[t]]))
+        ctl(Reading(np.array([current]), np.array([speed])), np.array([target]))
+        stale = kept_over_resets(np.array([current]), np.array([speed]))[0] - LOAD_PRIOR
+        s = ctl.last_states.copy()
+        assert ctl.last_actions[0] == ref_a[t]
+        if t in RESETS:
+            assert s[0, 0] == 0.0
+
+        def differs(value: float, state: np.ndarray = s, t: int = t) -> int:
+            state[0, 0] = value
+            return int(ctl.q.greedy(state)[0] != ref_a[t])
+
+        with_current += differs(current)
+        with_zero += differs(0.0)
+        with_stale += differs(stale)
+    assert with_current > 20 and with_zero > 20 and with_stale > 0, (
+        with_current, with_zero, with_stale)
+    assert len(np.unique(ref_a)) >= 4
+
+
+def test_numpy_load_estimate_sequence(load_estimate_ctl, load_estimate_run, tmp_path):
+    readings, targets, ref_a, ref_u = load_estimate_run
+    py, npz = export_numpy(load_estimate_ctl, tmp_path)
+    loader = _import_loader(py)
+    assert (loader.CHANGE_BANDS, loader.FORGETTING, loader.HELD_SMOOTHING) == (
+        CHANGE_BANDS, FORGETTING, HELD_SMOOTHING)
+    policy = loader.load(npz)
+    assert policy.load_signal == "load_estimate"
+    assert policy.state_units == load_estimate_ctl.task.config.state_units
+    policy.reset(0.0)
+    actions, outputs = [], []
+    for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            policy.reset(RESETS[t])
+        outputs.append(policy.step(float(current), float(speed), float(target)))
+        actions.append(policy.last_action)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+def test_onnx_load_estimate_metadata_and_caller_state(load_estimate_ctl, load_estimate_run,
+                                                       tmp_path):
+    """The model names the layout and the prior; the caller's own estimator forms state[0]."""
+    import onnx
+    import onnxruntime as ort
+
+    (path,) = export_onnx(load_estimate_ctl, tmp_path)
+    model = onnx.load(str(path))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["load_signal"] == "load_estimate"
+    assert json.loads(meta["task"])["load_prior"] == LOAD_PRIOR
+    assert f"load_prior = {LOAD_PRIOR!r} A per rad/s per cycle" in model.graph.doc_string
+    readings, targets, ref_a, ref_u = load_estimate_run
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    cfg = load_estimate_ctl.task.config
+    estimator = LoadEstimator(LOAD_PRIOR, cfg.band)
+    estimator.reset(1)
+    u, actions, outputs = 0.0, [], []
+    for t, ((current, speed), target) in enumerate(zip(readings, targets, strict=True)):
+        if t in RESETS:
+            u = RESETS[t]
+            estimator.reset(1)
+        load = estimator(np.array([current]), np.array([speed]))[0] - LOAD_PRIOR
+        state = np.array([[load, u, target - speed, speed]], dtype=np.float32)
+        _, a, du = sess.run(None, {"state": state})
+        u = min(max(u + float(du[0]), cfg.u_min), cfg.u_max)
+        actions.append(int(a[0]))
+        outputs.append(u)
+    _assert_sequence(actions, outputs, ref_a, ref_u)
+
+
+@needs_gcc
+def test_c_load_estimate_step_sequence_under_strict_flags(load_estimate_ctl, load_estimate_run,
+                                                          tmp_path):
+    sources = generate_c(fold(load_estimate_ctl), "wheel")
+    assert '#define WHEEL_LOAD_SIGNAL "load_estimate"' in sources["wheel.h"]
+    assert "#define WHEEL_LOAD_ESTIMATE_INPUT 1" in sources["wheel.h"]
+    for file, text in sources.items():
+        (tmp_path / file).write_text(text)
+    subprocess.run(["gcc", *STRICT_CFLAGS, *MCU_CFLAGS, "-c", "wheel.c"], cwd=tmp_path,
+                   check=True, capture_output=True)
+    export_c(load_estimate_ctl, tmp_path / "build")
+    binary = build_host_test(tmp_path / "build")
+    readings, targets, ref_a, ref_u = load_estimate_run
+    out = subprocess.run([str(binary), "step", "0"],
+                         input=_step_lines(readings, targets, RESETS),
+                         capture_output=True, text=True, check=True).stdout
+    arr = np.loadtxt(io.StringIO(out), ndmin=2)
+    _assert_sequence(arr[:, 0].astype(int), arr[:, 1], ref_a, ref_u)
 
 
 @pytest.fixture(scope="module")

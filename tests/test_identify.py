@@ -70,6 +70,27 @@ def test_it_measures_the_largest_speed_change_for_the_speed_change_input():
     assert ident.to_dict()["speed_change_range_rad_s"] == largest
 
 
+def test_it_measures_each_loads_estimate_and_the_prior_is_their_mean():
+    params = MotorParams()
+    plant = DCMotor(params, n_motors=3, load=["air", "floor", "heavy"])
+    ident = identify(plant, SpeedTask(), seed=0)
+    # the estimate is the inertia per torque and cycle, J / (k T): far apart for these loads
+    expected = plant._inertia / (params.torque_gain * params.cycle_time)
+    np.testing.assert_allclose(ident.load_estimates, expected, rtol=0.25)
+    prior = ident.load_prior()
+    assert prior == pytest.approx(np.mean(ident.load_estimates))
+    assert ident.load_estimate_range == pytest.approx(
+        max(abs(e - prior) for e in ident.load_estimates))
+    estimating = SpeedTask(SpeedTaskConfig(load_signal="load_estimate", load_prior=prior))
+    assert ident.input_magnitudes(estimating)[0] == pytest.approx(
+        0.5 * ident.load_estimate_range)
+    assert ident.to_dict()["load_estimates_a_per_rad_s"] == list(ident.load_estimates)
+    one = identify(DCMotor(params, load="floor"), SpeedTask(), seed=0)
+    # motors that all read alike: the input's range is half the prior, not 0
+    assert one.load_prior() > 0
+    assert one.load_estimate_range == pytest.approx(0.5 * one.load_prior())
+
+
 def test_advice_on_the_cycle_time():
     slow = identify(DCMotor(load_motor("magmotor-c40-flywheel").params, load="heavy"),
                     SpeedTask(), seed=0)

@@ -2,6 +2,8 @@
 
 import json
 
+import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from nfqdrive.cli import app
@@ -90,7 +92,7 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
                                    eval_tasks=3, curve_seeds=0)
     s = setup(config)
     assert s.recipe.episodes == 3  # 1.5 x 6 episodes spread over three loads
-    assert s.task.load_signal == "speed_change"  # the current cannot tell the loads apart
+    assert s.task.load_signal == "load_estimate"  # the current alone cannot tell the loads apart
     assert setup(MotorExperimentConfig(loads=("floor",))).task.load_signal == "current"
     metrics = run_motor_experiment(tmp_path, config)
     scored = set(metrics["controllers"]["nfq"])
@@ -98,11 +100,15 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
     assert metrics["trained_on"] == "air+floor+heavy"
     log = read_log(tmp_path / "transitions.parquet")
     assert set(log.column("motor")) == {0, 1, 2}  # one motor per load, one network
-    assert log.state_names[0] == "speed_change"
-    assert "sigmoid over (speed_change, u, error, speed, dU)" in (
+    assert log.state_names[0] == "load_estimate"
+    assert "sigmoid over (load_estimate, u, error, speed, dU)" in (
         tmp_path / "report.md").read_text()
-    assert NFQController.load(tmp_path / "controller.npz").task.config.speed_change_input
-    assert metrics["identification"]["speed_change_range_rad_s"] > 0
+    learned = NFQController.load(tmp_path / "controller.npz").task.config
+    estimates = metrics["identification"]["load_estimates_a_per_rad_s"]
+    assert learned.load_signal == "load_estimate"
+    # the free wheel's inertia is a fraction of a loaded wheel's; the prior is their mean
+    assert estimates[0] < 0.2 * min(estimates[1:])
+    assert learned.load_prior == pytest.approx(np.mean(estimates))
 
 
 def test_the_learning_curve_seeds_learned_in_a_second_process_equal_their_own_runs(tmp_path):

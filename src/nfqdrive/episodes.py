@@ -252,9 +252,9 @@ def make_transitions(
     """The task's transitions from motor records, one row per entry (1-D arrays of equal length).
 
     s = (L, U_prev, target - w, w), a, c = task.cost(s'), s' = (L', U, target - w', w'), with L
-    the task's load signal (:meth:`SpeedTask.load_input`: current in A, or speed change in
-    rad/s per cycle); speeds and targets in rad/s, inputs normalised. Not terminal: the speed
-    task never ends.
+    the task's load signal (:meth:`SpeedTask.load_inputs`: current in A, load estimate in A
+    per rad/s per cycle, or speed change in rad/s per cycle); speeds and targets in rad/s,
+    inputs normalised. Not terminal: the speed task never ends.
     """
     states = task.state_from(load_input, u_previous, target, speed)
     next_states = task.state_from(next_load_input, u, target, next_speed)
@@ -302,15 +302,21 @@ def transitions(trajectory: Trajectory, task: SpeedTask) -> MadeTransitions:
         before_ok = np.ones_like(keep)
         before_ok[1:] = tr.valid[:-1, None] & finite[:-2]
         keep &= before_ok
+    elif task.config.load_signal == "load_estimate":
+        # the estimate remembers the whole run: the one recomputed here is the controller's
+        # only while every cycle before was its own (a watchdog resets the controller, an
+        # overrun skips it)
+        keep &= np.cumprod(tr.valid[:, None] & finite[:-1], axis=0).astype(bool)
     step, motor = np.nonzero(keep)
     dropped = int(keep.size - step.size)
     if step.size == 0:
         return MadeTransitions(None, step, motor, dropped)
+    load = task.load_inputs(np.where(finite, tr.current, np.nan),
+                            np.where(finite, tr.speed, np.nan))
     speed, next_speed = tr.speed[step, motor], tr.speed[step + 1, motor]
-    speed_before = np.where(step > 0, tr.speed[np.maximum(step - 1, 0), motor], speed)
     made = make_transitions(
-        task, load_input=task.load_input(tr.current[step, motor], speed, speed_before),
+        task, load_input=load[step, motor],
         u_previous=u_prev[step, motor], speed=speed, actions=tr.actions[step, motor],
-        next_load_input=task.load_input(tr.current[step + 1, motor], next_speed, speed),
+        next_load_input=load[step + 1, motor],
         u=tr.u[step, motor], next_speed=next_speed, target=tr.target[step, motor])
     return MadeTransitions(made, step, motor, dropped)

@@ -51,9 +51,10 @@ LoadOpt = Annotated[str | None, typer.Option(
     "first (air). Only for a simulated drive (--plant sim, sim-board).")]
 LoadSignalOpt = Annotated[str | None, typer.Option(
     "--load-signal", help="The state's first input: 'current' (the measured current, A: the "
-    "paper) or 'speed-change' (the speed change since the last cycle, rad/s: it tells loads "
-    "apart, which the current cannot). Default: speed-change when --load names several "
-    "loads, else current.")]
+    "paper), 'load-estimate' (the current per unit of speed change, A per rad/s per cycle: "
+    "the drive's inertia, which tells loads apart where the current alone cannot) or "
+    "'speed-change' (the speed change since the last cycle, rad/s). Default: load-estimate "
+    "when --load names several loads, else current.")]
 SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Seeds every random draw (targets, "
                                       "exploration, the network, a simulated plant's noise).")]
 CycleOpt = Annotated[float | None, typer.Option(
@@ -682,11 +683,11 @@ def out_dir(path: Path, option: str = "--out") -> Path:
 def pick_load_signal(option: str | None, load: str | None) -> str:
     """The task's ``load_signal`` from ``--load-signal`` (default: by the loads ``--load``
     names), or a BadParameter."""
-    from nfqdrive.control.task import LOAD_SIGNALS
+    from nfqdrive.control.task import LOAD_SIGNALS, POOLED_LOAD_SIGNAL
 
     if option is None:
         names = {name.strip() for name in (load or "").split(",") if name.strip()}
-        return "speed_change" if len(names) > 1 else "current"
+        return POOLED_LOAD_SIGNAL if len(names) > 1 else "current"
     signal = option.replace("-", "_")
     if signal not in LOAD_SIGNALS:
         choices = " or ".join(repr(name.replace("_", "-")) for name in LOAD_SIGNALS)

@@ -31,22 +31,21 @@ class RandomIntegratingController:
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
-        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
+        self.load_signal = self.task.load_signal()  # the first input's memory
         self._cycle = 0
 
     def reset(self, u0: np.ndarray) -> None:
         """Start from integrated output u0 (normalised)."""
         u0 = np.atleast_1d(np.asarray(u0, dtype=float))
         self.u = np.clip(u0, self.task.config.u_min, self.task.config.u_max)
-        self.previous_speed = None
+        self.load_signal.reset(self.u.size)
         self._cycle = 0
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input: U plus a random dU."""
         n = self.u.size
         target = check_call(reading, target, n)
-        self.last_states = self.task.state(reading, self.u, target, self.previous_speed)
-        self.previous_speed = np.array(reading.speed, dtype=float)
+        self.last_states = self.task.state(reading, self.u, target, self.load_signal)
         if self._cycle % self.hold_cycles == 0:
             self.last_actions = self.rng.integers(self.task.n_actions, size=n)
         self._cycle += 1
@@ -83,7 +82,7 @@ class RandomLevelDriver:
         self.remaining = np.zeros(0, dtype=np.int64)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
-        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
+        self.load_signal = self.task.load_signal()  # the first input's memory
 
     def _draw(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Fresh levels (on the lattice) and hold times for ``n`` motors."""
@@ -97,15 +96,14 @@ class RandomLevelDriver:
         """Start from integrated output u0 (normalised), with fresh levels."""
         u0 = np.atleast_1d(np.asarray(u0, dtype=float))
         self.u = np.clip(u0, self.task.config.u_min, self.task.config.u_max)
-        self.previous_speed = None
+        self.load_signal.reset(self.u.size)
         self.level, self.remaining = self._draw(self.u.size)
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input: U moved towards (or held at) each wheel's level."""
         n = self.u.size
         target = check_call(reading, target, n)
-        self.last_states = self.task.state(reading, self.u, target, self.previous_speed)
-        self.previous_speed = np.array(reading.speed, dtype=float)
+        self.last_states = self.task.state(reading, self.u, target, self.load_signal)
         at_level = np.abs(self.u - self.level) < 0.5 * self.lattice
         done = at_level & (self.remaining <= 0)
         if done.any():
@@ -152,20 +150,19 @@ class SteeringDriver:
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
-        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
+        self.load_signal = self.task.load_signal()  # the first input's memory
 
     def reset(self, u0: np.ndarray) -> None:
         """Start from integrated output u0 (normalised)."""
         u0 = np.atleast_1d(np.asarray(u0, dtype=float))
         self.u = np.clip(u0, self.task.config.u_min, self.task.config.u_max)
-        self.previous_speed = None
+        self.load_signal.reset(self.u.size)
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input: U plus a dU towards the target (or a random one)."""
         n = self.u.size
         target = check_call(reading, target, n)
-        self.last_states = self.task.state(reading, self.u, target, self.previous_speed)
-        self.previous_speed = np.array(reading.speed, dtype=float)
+        self.last_states = self.task.state(reading, self.u, target, self.load_signal)
         error = self.last_states[:, 2] / self.task.config.band
         size_class = np.searchsorted(-np.array(self.THRESHOLDS), -np.abs(error))
         wanted = np.sign(error) * self._sizes[size_class]

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from nfqdrive.control.load_estimate import CHANGE_BANDS
 from nfqdrive.control.nfq_controller import NOMINAL_INPUT_SCALE
 from nfqdrive.control.task import SpeedTask, SpeedTaskConfig
 from nfqdrive.plants.dc_motor import DCMotor, MotorParams
@@ -50,7 +51,9 @@ class SpeedControlEnv(gym.Env):
     | 3 | wheel speed w | rad/s | about +-1.2 x max speed |
 
     With ``task.load_signal == "speed_change"`` index 0 is instead the speed change since the
-    last step, w_t - w_{t-1} in rad/s per step (0 after ``reset``), within +-2 x 1.2 x max speed.
+    last step, w_t - w_{t-1} in rad/s per step (0 after ``reset``), within +-2 x 1.2 x max speed;
+    with ``"load_estimate"`` the load estimate less the task's prior, A per rad/s per step
+    (:mod:`nfqdrive.control.load_estimate`; 0 after a ``reset`` that restarts the motor).
 
     ``observation="nominal"`` divides each by the NFQ network's nominal input scale
     (:data:`~nfqdrive.control.nfq_controller.NOMINAL_INPUT_SCALE`: 5 A, 0.5, 50 rad/s,
@@ -116,8 +119,14 @@ class SpeedControlEnv(gym.Env):
         self._scale = (NOMINAL_INPUT_SCALE[:4] if observation == "nominal"
                        else np.ones(4)).astype(np.float32)
         speed_limit = 1.2 * self.params.max_speed
-        signal = (2 * speed_limit if config.speed_change_input
-                  else self.params.current_limit + 1.0)
+        current = self.params.current_limit + 1.0
+        if config.speed_change_input:
+            signal = 2 * speed_limit
+        elif config.load_signal == "load_estimate":
+            # the estimate is a weighted mean of current excesses per informative change
+            signal = 2 * current / (CHANGE_BANDS * config.band) + config.prior
+        else:
+            signal = current
         high = np.array([signal, config.u_max, 2 * speed_limit, speed_limit], dtype=np.float32)
         low = np.array([-signal, config.u_min, -2 * speed_limit, -speed_limit],
                        dtype=np.float32)
@@ -128,6 +137,7 @@ class SpeedControlEnv(gym.Env):
         self._target = np.zeros(1)
         self._state = np.zeros((1, 4))
         self._reading = None
+        self._signal = self.task.load_signal()
         self._previous: float | None = None
 
     def equilibrium(self, speed: float) -> tuple[float, float]:
@@ -158,9 +168,10 @@ class SpeedControlEnv(gym.Env):
             self._reading = self.motor.reset(seed=int(self.np_random.integers(2**31)),
                                              speed=speed, u=u)
             self._u = np.array([u])
+            self._signal.reset(1)
         self._target = np.array([self._draw_target(previous)])
         self._previous = float(self._target[0])
-        self._state = self.task.state(self._reading, self._u, self._target)
+        self._state = self.task.state(self._reading, self._u, self._target, self._signal)
         return self._observation(), {"target": float(self._target[0]), "u": float(self._u[0])}
 
     def step(self, action):
@@ -169,9 +180,8 @@ class SpeedControlEnv(gym.Env):
         if self._reading is None:
             raise RuntimeError("call reset() before step()")
         self._u = self.task.integrate(self._u, np.array([int(action)]))
-        speed_before = self._state[:, 3].copy()
         self._reading = self.motor.step(self._u)
-        self._state = self.task.state(self._reading, self._u, self._target, speed_before)
+        self._state = self.task.state(self._reading, self._u, self._target, self._signal)
         cost = float(self.task.cost(self._state)[0])
         return self._observation(), -cost, False, False, {"target": float(self._target[0]),
                                                           "u": float(self._u[0])}

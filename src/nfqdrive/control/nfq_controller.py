@@ -27,9 +27,10 @@ NOMINAL_INPUT_SCALE = np.array([5.0, 0.5, 50.0, 50.0, 0.15])
 class NFQController:
     """Speed controller for ``n`` motors sharing one Q-network (as on the robot).
 
-    Each cycle: state s = (I, U, E, w) per motor (I: the task's load signal, the current or
-    the speed change since the last call), action a = argmin_b Q(s, b) (with
-    probability ``epsilon`` a uniformly random action instead), U <- clip(U + dU[a]).
+    Each cycle: state s = (I, U, E, w) per motor (I: the task's load signal, the current, the
+    load estimate or the speed change since the last call, kept by :attr:`load_signal`),
+    action a = argmin_b Q(s, b) (with probability ``epsilon`` a uniformly random action
+    instead), U <- clip(U + dU[a]).
     The returned u is U. Construct, ``reset(u0)``, then call once per cycle.
 
     Args:
@@ -39,6 +40,8 @@ class NFQController:
         rng: Generator for exploration (required when epsilon > 0).
 
     Attributes:
+        load_signal: The memory that forms the state's first input reading by reading
+            (:class:`~nfqdrive.control.task.LoadSignal`; ``reset`` clears it).
         last_states: States (n, 4) seen at the last call.
         last_actions: Action indices (n,) chosen at the last call.
     """
@@ -72,21 +75,20 @@ class NFQController:
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
-        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
+        self.load_signal = self.task.load_signal()  # the first input's memory
 
     def reset(self, u0: np.ndarray) -> None:
         """Start with integrated output U = u0 (normalised) for ``len(u0)`` motors."""
         u0 = np.atleast_1d(np.asarray(u0, dtype=float))
         self.u = np.clip(as_motor_vector(u0, u0.size, "u0"), self.task.config.u_min,
                          self.task.config.u_max)
-        self.previous_speed = None
+        self.load_signal.reset(self.u.size)
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next amplifier input u per motor (normalised) from the reading and targets."""
         n = self.u.size
         target = check_call(reading, target, n)
-        states = self.task.state(reading, self.u, target, self.previous_speed)
-        self.previous_speed = np.array(reading.speed, dtype=float)
+        states = self.task.state(reading, self.u, target, self.load_signal)
         actions = self.q.greedy(states)
         if self.epsilon > 0.0:
             explore = self.rng.random(n) < self.epsilon

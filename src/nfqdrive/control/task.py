@@ -2,9 +2,11 @@
 
 This module is the only place that knows the paper's cost function (eq. 2) and the state's
 layout. The state's first input carries the load: the paper's armature current I, or -- for
-one controller over several loads -- the last cycle's speed change w_t - w_{t-1}. At a given
-(U, w) the current is the same on every load (the armature equation), while the speed change
-differs with the load's inertia and friction (docs/motors.md, pooled loads).
+one controller over several loads -- the load estimate (:mod:`nfqdrive.control.load_estimate`:
+the current per unit of speed change, the drive's inertia as the controller measures it) or
+the last cycle's speed change w_t - w_{t-1}. At a given (U, w) the current alone is the same on
+every load (the armature equation); set against the speed change it is the load's inertia
+(docs/motors.md, pooled loads).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from nfqdrive.control.load_estimate import LoadEstimator, load_estimates
 from nfqdrive.plants.protocol import Reading
 
 #: Names and units of the state columns, in order (the paper's layout).
@@ -25,7 +28,14 @@ LOAD_SIGNALS = {
     "speed_change": ("speed_change", "rad/s per cycle",
                      "speed change since the last cycle, compressed beyond one band: "
                      "band * asinh((w_t - w_(t-1)) / band)"),
+    "load_estimate": ("load_estimate", "A per rad/s per cycle",
+                      "the load estimate (current per unit of speed change over a cycle, "
+                      "load_estimate.py) less the task's load_prior"),
 }
+
+#: The load signal of one controller learned over several loads: the load estimate tells them
+#: apart while a speed is held, where the current alone cannot (docs/motors.md).
+POOLED_LOAD_SIGNAL = "load_estimate"
 
 
 def compress_speed_change(change: np.ndarray | float, band: float) -> np.ndarray:
@@ -60,10 +70,18 @@ class SpeedTaskConfig:
     out; the evaluation still counts steps outside the band."""
     load_signal: str = "current"
     """The state's first input: ``"current"``, the measured armature current I in A (the
-    paper), or ``"speed_change"``, the speed change since the last decision w_t - w_{t-1} in
-    rad/s per cycle (0 at a controller's first decision after ``reset``), compressed beyond
-    one band per cycle (:func:`compress_speed_change`), which tells loads apart where the
-    current cannot."""
+    paper); ``"load_estimate"``, the load estimate of :mod:`nfqdrive.control.load_estimate`
+    less :attr:`load_prior`, A per rad/s of speed change per cycle (0 at a controller's first
+    decision after ``reset``), which tells loads apart where the current alone cannot and
+    holds while a speed is held; or ``"speed_change"``, the speed change since the last
+    decision w_t - w_{t-1} in rad/s per cycle (0 at a controller's first decision after
+    ``reset``), compressed beyond one band per cycle (:func:`compress_speed_change`)."""
+    load_prior: float | None = None
+    """The load estimate before its first informative cycle, A per rad/s of speed change per
+    cycle, and the estimate's zero as the network sees it (``"load_estimate"`` only). None:
+    learning sets it to the mean the identification measured over the drives it learns on
+    (:meth:`~nfqdrive.learning.identify.Identification.load_prior`); 0 where nothing was
+    identified."""
     state_names: tuple[str, ...] = field(default=STATE_NAMES, init=False)
     """Names of the state columns (the first by :attr:`load_signal`; U normalised, E and w in
     rad/s)."""
@@ -85,6 +103,11 @@ class SpeedTaskConfig:
             )
         if not (math.isfinite(self.inband_cost) and 0.0 <= self.inband_cost < 1.0):
             raise ValueError(f"inband_cost must be in [0, 1), got {self.inband_cost}")
+        if self.load_prior is not None and not (
+                isinstance(self.load_prior, int | float) and math.isfinite(self.load_prior)
+                and self.load_prior >= 0.0):
+            raise ValueError(f"load_prior must be finite and >= 0 A per rad/s, got "
+                             f"{self.load_prior!r}")
         if self.load_signal not in LOAD_SIGNALS:
             raise ValueError(f"load_signal must be one of {sorted(LOAD_SIGNALS)}, got "
                              f"{self.load_signal!r}")
@@ -95,6 +118,12 @@ class SpeedTaskConfig:
     def state_units(self) -> tuple[str, ...]:
         """Units of the state columns, in order."""
         return (LOAD_SIGNALS[self.load_signal][1], *STATE_UNITS[1:])
+
+    @property
+    def prior(self) -> float:
+        """The load estimate's prior in use, A per rad/s per cycle (:attr:`load_prior`, 0 if
+        None)."""
+        return 0.0 if self.load_prior is None else float(self.load_prior)
 
     @property
     def speed_change_input(self) -> bool:
@@ -134,29 +163,40 @@ class SpeedTask:
         """Number of integrating actions."""
         return int(self.action_values.size)
 
-    def state(self, reading: Reading, u: np.ndarray, target: np.ndarray,
-              previous_speed: np.ndarray | None = None) -> np.ndarray:
-        """The controller's input (load signal, U [normalised], E = w_d - w [rad/s],
-        w [rad/s]), shape (n_motors, 4). ``previous_speed``: the speed the controller saw at
-        its last decision, rad/s (None at its first: the speed change is then 0)."""
-        speed = np.asarray(reading.speed, dtype=float)
-        before = speed if previous_speed is None else previous_speed
-        return self.state_from(self.load_input(reading.current, speed, before), u, target,
-                               speed)
+    def load_signal(self) -> LoadSignal:
+        """A fresh memory of the state's first input for one controller (:class:`LoadSignal`)."""
+        return LoadSignal(self.config)
 
-    def load_input(self, current: np.ndarray, speed: np.ndarray,
-                   previous_speed: np.ndarray) -> np.ndarray:
-        """The state's first input from the current (A), the speed (rad/s) and the speed at
-        the decision before (rad/s): the current, or ``speed - previous_speed`` compressed
-        (:func:`compress_speed_change`)."""
-        if self.config.speed_change_input:
-            return compress_speed_change(np.asarray(speed, dtype=float) - previous_speed,
-                                         self.config.band)
-        return np.asarray(current, dtype=float)
+    def state(self, reading: Reading, u: np.ndarray, target: np.ndarray,
+              signal: LoadSignal | None = None) -> np.ndarray:
+        """The controller's input (load signal, U [normalised], E = w_d - w [rad/s],
+        w [rad/s]), shape (n_motors, 4). ``signal``: the controller's :class:`LoadSignal`,
+        which takes this reading (None: a first decision after a reset)."""
+        speed = np.asarray(reading.speed, dtype=float)
+        if signal is None:
+            signal = self.load_signal()
+            signal.reset(speed.size)
+        return self.state_from(signal(reading), u, target, speed)
+
+    def load_inputs(self, current: np.ndarray, speed: np.ndarray) -> np.ndarray:
+        """The state's first input after each reading of a run from a controller's reset
+        (current A, speed rad/s, shape (T, n)), shape (T, n), as :class:`LoadSignal` gives it
+        reading by reading."""
+        current = np.asarray(current, dtype=float)
+        speed = np.asarray(speed, dtype=float)
+        config = self.config
+        if config.load_signal == "speed_change":
+            change = np.zeros_like(speed)
+            change[1:] = np.diff(speed, axis=0)
+            return compress_speed_change(change, config.band)
+        if config.load_signal == "load_estimate":
+            return load_estimates(current, speed, config.prior, config.band) - config.prior
+        return current.copy()
 
     def load_input_range(self, signal_range: float) -> float:
         """The largest |first input| for a load signal reaching +- ``signal_range`` (the
-        current in A, or the raw speed change in rad/s per cycle, as identified)."""
+        current in A, the raw speed change in rad/s per cycle, or the load estimate's largest
+        distance from the prior in A per rad/s per cycle, as identified)."""
         if self.config.speed_change_input:
             return float(compress_speed_change(signal_range, self.config.band))
         return float(signal_range)
@@ -187,3 +227,33 @@ class SpeedTask:
         error = states[:, 2]
         inside = self.config.step_cost * self.config.inband_cost * (error / self.config.band) ** 2
         return np.where(self.outside_band(error), self.config.step_cost, inside)
+
+
+class LoadSignal:
+    """The state's first input for one controller's motors, reading by reading: the current,
+    or the speed change or load estimate, which remember earlier readings. ``reset(n)`` at the
+    controller's reset, then one call per reading (the controllers do both)."""
+
+    def __init__(self, config: SpeedTaskConfig) -> None:
+        self.config = config
+        self._previous: np.ndarray | None = None  # rad/s, the speed at the last reading
+        self._estimator = (LoadEstimator(config.prior, config.band)
+                           if config.load_signal == "load_estimate" else None)
+
+    def reset(self, n_motors: int) -> None:
+        """Forget every reading (``n_motors`` motors)."""
+        self._previous = None
+        if self._estimator is not None:
+            self._estimator.reset(n_motors)
+
+    def __call__(self, reading: Reading) -> np.ndarray:
+        """The first input after ``reading``, shape (n,)."""
+        speed = np.asarray(reading.speed, dtype=float)
+        current = np.asarray(reading.current, dtype=float)
+        if self._estimator is not None:
+            return self._estimator(current, speed) - self.config.prior
+        if self.config.speed_change_input:
+            before = speed if self._previous is None else self._previous
+            self._previous = speed.copy()
+            return compress_speed_change(speed - before, self.config.band)
+        return current.copy()

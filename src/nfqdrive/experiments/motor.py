@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from nfqdrive.control.nfq_controller import NFQController
-from nfqdrive.control.task import SpeedTaskConfig
+from nfqdrive.control.task import POOLED_LOAD_SIGNAL, SpeedTaskConfig
 from nfqdrive.evaluation import figures
 from nfqdrive.evaluation.bound import bang_bang_steps
 from nfqdrive.evaluation.evaluate import Bench, drive_band, motor_bench
@@ -100,8 +100,8 @@ def setup(config: MotorExperimentConfig) -> Setup:
     names = config.eval_loads if config.eval_loads is not None else params.load_names
     evaluated = tuple(params.load(name) for name in names)
     recipe, signal = config.recipe, "current"
-    if len(loads) > 1:  # the current cannot tell loads apart, the speed change can (task.py)
-        evaluated, signal = (*evaluated, held_out_load(loads)), "speed_change"
+    if len(loads) > 1:  # the current alone cannot tell loads apart (task.py)
+        evaluated, signal = (*evaluated, held_out_load(loads)), POOLED_LOAD_SIGNAL
         episodes = max(config.recipe.episodes_per_fit,
                        round(config.recipe.episodes * config.pooled_budget / len(loads)))
         recipe = dataclasses.replace(recipe, episodes=episodes)

@@ -66,6 +66,10 @@ _LOAD_MEANING = {
                      "{UNAME}_BAND_RAD_S = {band} rad/s, previous_speed the struct's (the "
                      "change itself up to about one band per cycle, growing with its "
                      "logarithm beyond); 0 at the first step after reset"),
+    "load_estimate": ("the load estimate less {UNAME}_LOAD_PRIOR: the current above what "
+                      "holding the speed draws, per unit of speed change, over the steps "
+                      "whose speed changes by at least 0.4 bands (band = {UNAME}_BAND_RAD_S "
+                      "= {band} rad/s), kept in the struct; 0 at the first step after reset"),
 }
 _STATE_MEANING = (
     "integrated output U before this cycle's step (the struct's u)",
@@ -83,6 +87,24 @@ _LOAD_INPUT = {
         "        ? {UNAME}_BAND_RAD_S\n"
         "          * asinhf((speed_rad_s - ctl->previous_speed) / {UNAME}_BAND_RAD_S)\n"
         "        : 0.0f;"),
+    "load_estimate": (
+        "    /* the load estimate after this reading (A per rad/s per cycle) less its prior, as\n"
+        "     * the Python controller's: a step whose speed changes by at least 0.4 bands\n"
+        "     * updates the least-squares sums (earlier steps keep 0.95 of their weight), a\n"
+        "     * smaller change the current held in this direction of travel (0.9 kept) */\n"
+        "    if (ctl->has_previous) {{\n"
+        "        float change = speed_rad_s - ctl->previous_speed;\n"
+        "        int side = speed_rad_s + ctl->previous_speed < 0.0f ? 1 : 0;\n"
+        "        float held = ctl->held_current[side];\n"
+        "        if (fabsf(change) >= 0.4f * {UNAME}_BAND_RAD_S) {{\n"
+        "            ctl->current_change = 0.95f * ctl->current_change\n"
+        "                                  + (current_a - held) * change;\n"
+        "            ctl->change_square = 0.95f * ctl->change_square + change * change;\n"
+        "        }} else {{\n"
+        "            ctl->held_current[side] = 0.9f * held + 0.1f * current_a;\n"
+        "        }}\n"
+        "    }}\n"
+        "    state[0] = ctl->current_change / ctl->change_square - {UNAME}_LOAD_PRIOR;"),
 }
 # The header's note on NAME_step, per load signal.
 _STEP_NOTE = {
@@ -92,11 +114,16 @@ _STEP_NOTE = {
         " * (ctl->previous_speed; reset clears it, so the first step after reset sees 0),\n"
         " * compressed beyond one band: band * asinhf(change / band), band =\n"
         " * {UNAME}_BAND_RAD_S. It is not the current: current_a only has to be finite."),
+    "load_estimate": (
+        " * This controller's state[0] is the load estimate less {UNAME}_LOAD_PRIOR, from\n"
+        " * current_a and the speed change since the previous decision (the struct keeps its\n"
+        " * sums; reset returns them to the prior, so the first step after reset sees 0)."),
 }
 # The maths functions the firmware part calls, per load signal (the header's first lines).
 _MATH_FUNCTIONS = {
     "current": "expf, isfinite",
     "speed_change": "expf, asinhf, isfinite",
+    "load_estimate": "expf, fabsf, isfinite",
 }
 
 
@@ -189,6 +216,8 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         "tanh_def": _TANH_DEF if policy.rest else "",
         "load_signal": policy.load_signal,
         "speed_change": int(policy.load_signal == "speed_change"),
+        "load_estimate": int(policy.load_signal == "load_estimate"),
+        "load_prior_c": c_float(policy.task_config.prior),
         "band": f"{band:g}", "band_c": c_float(band),
         "math_functions": _MATH_FUNCTIONS[policy.load_signal],
         "load_input": _LOAD_INPUT[policy.load_signal].format(UNAME=uname),

@@ -20,8 +20,9 @@ class FoldedPolicy:
     """The greedy policy of an :class:`NFQController` rewritten for cheap evaluation.
 
     Evaluation for one state s = (load signal, U, E [rad/s], w [rad/s]) and action index a,
-    where the load signal is the task's (:attr:`load_signal`: the current I in A, or the speed
-    change since the last decision in rad/s per cycle); the network only sees the number, so
+    where the load signal is the task's (:attr:`load_signal`: the current I in A, the load
+    estimate in A per rad/s per cycle, or the speed change since the last decision in rad/s
+    per cycle); the network only sees the number, so
     folding does not depend on the layout, but whoever forms s must::
 
         h = tanh(w_state @ s + bias_per_action[a])        # first layer
@@ -71,7 +72,8 @@ class FoldedPolicy:
 
     @property
     def load_signal(self) -> str:
-        """The state's first input: "current" (A) or "speed_change" (rad/s per cycle)."""
+        """The state's first input: "current" (A), "load_estimate" (A per rad/s per cycle) or
+        "speed_change" (rad/s per cycle)."""
         return self.task_config.load_signal
 
     @property

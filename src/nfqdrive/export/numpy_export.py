@@ -24,7 +24,8 @@ def export_numpy(controller: NFQController, out_dir: Path, name: str = "nfq_poli
     on any host with NumPy, without nfqdrive or PyTorch. The loader forms the state's first
     column by the file's task "load_signal" (the current in A, or for "speed_change" the
     speed minus the previous step's, remembered by the loader, compressed beyond the task's
-    band: ``band * asinh(change / band)`` in rad/s per cycle), so ``step`` takes the same
+    band: ``band * asinh(change / band)`` in rad/s per cycle; for "load_estimate" the load
+    estimate, its memory kept by the loader, less the task's prior), so ``step`` takes the same
     readings for every controller. Returns the paths written.
     """
     out_dir = Path(out_dir)

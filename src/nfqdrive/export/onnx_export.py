@@ -44,12 +44,17 @@ _FORMED_BY = {
     "speed_change": (" with band = {band} rad/s (the task's band) and w_(t-1) the speed at "
                      "the caller's previous decision, which the caller keeps; 0 at the first "
                      "decision after a reset"),
+    "load_estimate": (" with load_prior = {prior} A per rad/s per cycle and band = {band} rad/s "
+                      "(the metadata task's): the caller runs the estimate over its readings "
+                      "(nfqdrive.control.load_estimate.LoadEstimator, or the C and NumPy "
+                      "exports' step) and keeps it; 0 at the first decision after a reset"),
 }
 
 
 def formed_by(policy: FoldedPolicy) -> str:
     """How the caller forms state[0], after LOAD_SIGNALS' meaning (the graph's doc string)."""
-    return _FORMED_BY[policy.load_signal].format(band=repr(policy.task_config.band))
+    return _FORMED_BY[policy.load_signal].format(band=repr(policy.task_config.band),
+                                                 prior=repr(policy.task_config.prior))
 
 
 def state_layout(policy: FoldedPolicy) -> str:
@@ -140,7 +145,9 @@ def export_onnx(controller: NFQController, out_dir: Path, name: str = "nfq_polic
     caller's previous decision compressed beyond one band, ``band * asinh((speed -
     previous_speed) / band)`` in rad/s per cycle with the task's band in rad/s (the metadata
     ``task``'s "band", also stated in the graph's doc string), 0 at the first decision after
-    a reset (the graph is stateless, so that memory stays with the caller, like U).
+    a reset; for "load_estimate" the load estimate less the task's "load_prior"
+    (:class:`~nfqdrive.control.load_estimate.LoadEstimator`, A per rad/s per cycle). The
+    graph is stateless, so that memory stays with the caller, like U.
 
     Outputs ``q_values`` float32 (N, n_actions) in cost units, ``action`` int64 (N,) =
     argmin (ties: lowest index) and ``du`` float32 (N,) = dU of that action. The integrator

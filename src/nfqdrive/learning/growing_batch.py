@@ -16,6 +16,7 @@ own, where the calls of one run share theirs).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable, Sequence
@@ -103,6 +104,8 @@ class GrowingBatch:
         self.identification = ident
         task = task if task is not None else SpeedTaskConfig(band=ident.band(),
                                                              load_signal=load_signal)
+        if task.load_signal == "load_estimate" and task.load_prior is None:
+            task = dataclasses.replace(task, load_prior=ident.load_prior())
         self.task = SpeedTask(recipe.learning_task(task))
         self.cycles = recipe.episode_cycles(cycle_time, ident.time_constant)
         self.first = ident.trajectory.decisions  # the identification opens the budget
@@ -274,7 +277,8 @@ def learn(
             collector for a real plant).
         progress: Called as ``progress(episodes_done, episodes)``.
         load_signal: The state's first input when ``task`` is None
-            (:attr:`SpeedTaskConfig.load_signal`: ``"current"`` or ``"speed_change"``).
+            (:attr:`SpeedTaskConfig.load_signal`: ``"current"``, ``"load_estimate"`` or
+            ``"speed_change"``).
     """
     from nfqdrive.nfq import fit  # PyTorch only when training: the CLI works without it
 

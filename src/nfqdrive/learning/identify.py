@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nfqdrive.control.load_estimate import load_estimates
 from nfqdrive.control.task import SpeedTask
 from nfqdrive.episodes import Start, Trajectory
 from nfqdrive.plants.protocol import Plant, Reading
@@ -47,7 +48,8 @@ NOISE_BANDS = 8.0
 CURRENT_SHARE, SPEED_SHARE = 0.5, 1.0 / 2.4
 #: Where :meth:`Identification.to_dict` (and so a log's header) keeps each load signal's range.
 LOAD_SIGNAL_RANGE_KEYS = {"current": "current_range_a",
-                          "speed_change": "speed_change_range_rad_s"}
+                          "speed_change": "speed_change_range_rad_s",
+                          "load_estimate": "load_estimate_range_a_per_rad_s"}
 
 
 class IdentificationIncomplete(RuntimeError):
@@ -89,7 +91,7 @@ class StepDriver:
         self.u = np.zeros(0)
         self.last_states = np.zeros((0, 4))
         self.last_actions = np.zeros(0, dtype=np.int64)
-        self.previous_speed: np.ndarray | None = None  # rad/s, at the last decision
+        self.load_signal = self.task.load_signal()  # the first input's memory
 
     def done(self) -> bool:
         """True once every level has been held."""
@@ -98,14 +100,13 @@ class StepDriver:
     def reset(self, u0: np.ndarray) -> None:
         """Start from input ``u0`` (normalised)."""
         self.u = np.asarray(u0, dtype=float).copy()
-        self.previous_speed = None
+        self.load_signal.reset(self.u.size)
 
     def __call__(self, reading: Reading, target: np.ndarray) -> np.ndarray:
         """The next input: one action nearer the level (normalised)."""
         self._observe(reading)
         level = LEVELS[min(self.level_index, len(LEVELS) - 1)]
-        self.last_states = self.task.state(reading, self.u, target, self.previous_speed)
-        self.previous_speed = np.array(reading.speed, dtype=float)
+        self.last_states = self.task.state(reading, self.u, target, self.load_signal)
         reach = np.clip(self.u[:, None] + self.task.action_values[None, :],
                         self.task.config.u_min, self.task.config.u_max)
         self.last_actions = np.abs(reach - level).argmin(axis=1)
@@ -171,6 +172,9 @@ class Identification:
             per cycle (the speed-change load signal's range; a full reversal included).
         reachable_speeds: Each motor's own reachable speed, rad/s (the smaller steady |speed|
             at u = +1 and u = -1); motors under different loads reach different speeds.
+        load_estimates: Each motor's load estimate at the experiment's end, A per rad/s of
+            speed change per cycle (:mod:`nfqdrive.control.load_estimate`, from no prior, with
+            the band :meth:`band` suggests): a drive's inertia as a controller measures it.
     """
 
     reachable_speed: float
@@ -181,6 +185,7 @@ class Identification:
     speed_noise: float = 0.0
     speed_change_range: float = 0.0
     reachable_speeds: tuple[float, ...] = ()
+    load_estimates: tuple[float, ...] = ()
 
     @property
     def seconds(self) -> float:
@@ -212,7 +217,22 @@ class Identification:
         """The largest |value| of the state's first input seen: the current range (A) or the
         speed-change range (rad/s per cycle)."""
         return {"current": self.current_range,
-                "speed_change": self.speed_change_range}[load_signal]
+                "speed_change": self.speed_change_range,
+                "load_estimate": self.load_estimate_range}[load_signal]
+
+    @property
+    def load_estimate_range(self) -> float:
+        """The load-estimate input's range, A per rad/s per cycle: the largest distance of a
+        motor's estimate from :meth:`load_prior` (the input is the estimate less the prior),
+        at least half the prior (motors that all read alike); 0 if none."""
+        prior = self.load_prior()
+        spread = max((abs(e - prior) for e in self.load_estimates), default=0.0)
+        return max(spread, 0.5 * prior)
+
+    def load_prior(self) -> float:
+        """The load estimate's prior for a controller over these motors: their mean estimate,
+        A per rad/s per cycle (0 if none)."""
+        return float(np.mean(self.load_estimates)) if self.load_estimates else 0.0
 
     def advice(self, cycle_time: float) -> str | None:
         """A warning when the cycle time does not suit the drive's time constant, else None."""
@@ -238,7 +258,9 @@ class Identification:
                 "settled": self.settled, "seconds": self.seconds,
                 "speed_noise_rad_s": self.speed_noise, "band_rad_s": self.band(),
                 "speed_change_range_rad_s": self.speed_change_range,
-                "reachable_speeds_rad_s": list(self.reachable_speeds)}
+                "reachable_speeds_rad_s": list(self.reachable_speeds),
+                "load_estimates_a_per_rad_s": list(self.load_estimates),
+                "load_estimate_range_a_per_rad_s": self.load_estimate_range}
 
 
 def default_band(reachable_speed: float, speed_noise: float = 0.0) -> float:
@@ -282,9 +304,13 @@ def identify(plant: Plant, task: SpeedTask, collector=None, *, seed: int | None 
     current = float(np.nanmax(np.abs(trajectory.current)))
     speed_change = float(np.nanmax(np.abs(np.diff(trajectory.speed, axis=0)), initial=0.0))
     rise = trajectory.segment(0, driver.rise_end)
+    noise = driver.speed_noise()
+    estimates = load_estimates(trajectory.current, trajectory.speed, 0.0,
+                               default_band(reach, noise))[-1]
     return Identification(reach, current, rise_time(rise, steady[LEVELS[0]]), driver.settled,
-                          trajectory, driver.speed_noise(), speed_change,
-                          tuple(float(v) for v in np.atleast_1d(each)))
+                          trajectory, noise, speed_change,
+                          tuple(float(v) for v in np.atleast_1d(each)),
+                          tuple(float(v) for v in np.atleast_1d(estimates)))
 
 
 def rise_time(trajectory: Trajectory, final: np.ndarray) -> float:

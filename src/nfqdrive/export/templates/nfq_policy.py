@@ -26,7 +26,14 @@ controller file names it (task "load_signal"; files without the key are "current
   task's band in rad/s (``policy.task["band"]``), so the change itself up to about one band
   and growing with its logarithm beyond; 0 at the first step after ``reset``. ``step``
   keeps the previous speed itself; the ``current`` argument is then not an input (it is
-  still checked to be finite, so the call is the same for every controller).
+  still checked to be finite, so the call is the same for every controller);
+- "load_estimate": the load estimate less the task's prior (``policy.task["load_prior"]``),
+  A per rad/s of speed change per cycle: the current above what holding the speed draws, per
+  unit of the speed change, over the steps whose speed changes by at least 0.4 bands
+  (exponentially weighted least squares, 0.95 per such step, the prior weighted as one
+  change of one band); the steps in between update the held current (0.9 per step, one per
+  direction of travel). ``step`` keeps this memory itself; 0 at the first step after
+  ``reset``. As nfqdrive's ``nfqdrive.control.load_estimate``, operation for operation.
 
 ``step`` takes the same three readings for both, so code calling it need not know which.
 """
@@ -64,7 +71,14 @@ LOAD_SIGNALS = {
     "speed_change": ("speed_change", "rad/s per cycle",
                      "speed change since the last cycle, compressed beyond one band: "
                      "band * asinh((w_t - w_(t-1)) / band)"),
+    "load_estimate": ("load_estimate", "A per rad/s per cycle",
+                      "the load estimate (current per unit of speed change over a cycle, "
+                      "load_estimate.py) less the task's load_prior"),
 }
+#: The load estimate's constants, as nfqdrive.control.load_estimate's: a step informs it when
+#: its speed changes by at least CHANGE_BANDS bands; earlier informative steps keep FORGETTING
+#: of their weight at each new one, the held current HELD_SMOOTHING at each held step.
+CHANGE_BANDS, FORGETTING, HELD_SMOOTHING = 0.4, 0.95, 0.9
 #: What a task without "load_signal" (a file written before the key existed) means.
 DEFAULT_LOAD_SIGNAL = "current"
 
@@ -87,7 +101,8 @@ class Policy:
             speed-change input is measured from it (kept for the current layout too).
         last_action: Action index chosen by the last ``step`` (-1 before the first).
         task: The task configuration stored in the file (band in rad/s, ...).
-        load_signal: The state's first column, "current" or "speed_change" (LOAD_SIGNALS).
+        load_signal: The state's first column, "current", "speed_change" or "load_estimate"
+            (LOAD_SIGNALS).
         state_names, state_units: The state's columns in order, as ``step`` forms them and
             ``q_values`` / ``greedy`` expect them.
     """
@@ -108,11 +123,18 @@ class Policy:
         self.state_names = (name, *STATE_NAMES[1:])
         self.state_units = (unit, *STATE_UNITS[1:])
         self._speed_change = self.load_signal == "speed_change"
-        # The task's band (rad/s): the speed-change input is compressed beyond it.
-        self._band = float(task["band"]) if self._speed_change else math.nan
-        if self._speed_change and not (math.isfinite(self._band) and self._band > 0.0):
+        self._estimate = self.load_signal == "load_estimate"
+        # The task's band (rad/s): the speed-change input is compressed beyond it, and it
+        # scales the load estimate's informative change and its prior's weight.
+        self._band = float(task["band"]) if self._speed_change or self._estimate else math.nan
+        if (self._speed_change or self._estimate) and not (
+                math.isfinite(self._band) and self._band > 0.0):
             raise PolicyFileError(f"the task's band must be finite and > 0 rad/s, got "
                                   f"{task['band']!r}")
+        self._prior = float(task.get("load_prior") or 0.0)  # A per rad/s per cycle
+        if self._estimate and not (math.isfinite(self._prior) and self._prior >= 0.0):
+            raise PolicyFileError(f"the task's load_prior must be finite and >= 0, got "
+                                  f"{task.get('load_prior')!r}")
         self.target_scale = float(target_scale)
         self.output = activations[-1]
         # Fold input scaling, the action input and the sigmoid's 0.5 factors into the weights,
@@ -137,6 +159,26 @@ class Policy:
         self.u = 0.0
         self.previous_speed: float | None = None
         self.last_action = -1
+        self._forget_load()
+
+    def _forget_load(self) -> None:
+        weight = self._band * self._band if self._estimate else 1.0
+        self._change_square = weight  # weighted sum of squared speed changes, (rad/s)^2
+        self._current_change = self._prior * weight  # ... of current excess x change, A rad/s
+        self._held = [0.0, 0.0]  # held current forwards, backwards, A
+
+    def _load_estimate(self, current: float, speed: float) -> float:
+        if self.previous_speed is not None:
+            change = speed - self.previous_speed
+            side = 1 if speed + self.previous_speed < 0.0 else 0
+            before = self._held[side]
+            if abs(change) >= CHANGE_BANDS * self._band:
+                self._current_change = (FORGETTING * self._current_change
+                                        + (current - before) * change)
+                self._change_square = FORGETTING * self._change_square + change * change
+            else:
+                self._held[side] = HELD_SMOOTHING * before + (1.0 - HELD_SMOOTHING) * current
+        return self._current_change / self._change_square - self._prior
 
     @property
     def n_actions(self) -> int:
@@ -175,21 +217,24 @@ class Policy:
         return np.argmin(self._z(self._check(states)), axis=-1)
 
     def reset(self, u0: float = 0.0) -> None:
-        """Start with integrated output U = u0 (normalised, clipped to [u_min, u_max]) and no
-        previous speed: the next step's speed change is 0, as NFQController's after reset."""
+        """Start with integrated output U = u0 (normalised, clipped to [u_min, u_max]), no
+        previous speed and the load estimate at its prior: the next step's speed change and
+        load estimate input are 0, as NFQController's after reset."""
         if not math.isfinite(u0):
             raise ValueError(f"u0 must be finite, got {u0}")
         self.u = min(max(float(u0), self.u_min), self.u_max)
         self.previous_speed = None
         self.last_action = -1
+        self._forget_load()
 
     def step(self, current: float, speed: float, target: float) -> float:
         """One control cycle: measured current (A), measured speed (rad/s) and target speed
         (rad/s) in, the next amplifier input u = U (normalised) out.
 
-        state[0] is ``current`` or, for load signal "speed_change", ``speed`` minus the speed
+        state[0] is ``current``; for load signal "speed_change", ``speed`` minus the speed
         of the previous step compressed beyond one band, ``band * asinh(change / band)``
-        (0 at the first step after ``reset``). All three readings must be
+        (0 at the first step after ``reset``); for "load_estimate" the load estimate after
+        this reading less the prior (the module docstring). All three readings must be
         finite for either layout (ValueError otherwise, and nothing changes): one rule for
         every controller file, as the C export's.
         """
@@ -201,6 +246,8 @@ class Policy:
             previous = speed if self.previous_speed is None else self.previous_speed
             # as nfqdrive.control.task.compress_speed_change, operation for operation
             s[0] = self._band * np.arcsinh((speed - previous) / self._band)
+        elif self._estimate:
+            s[0] = self._load_estimate(float(current), float(speed))
         else:
             s[0] = current
         self.previous_speed = float(speed)
