@@ -214,8 +214,8 @@ class Identification:
         return np.broadcast_to(chosen, (int(n_motors),)).astype(float)
 
     def load_signal_range(self, load_signal: str) -> float:
-        """The largest |value| of the state's first input seen: the current range (A) or the
-        speed-change range (rad/s per cycle)."""
+        """The largest |value| of the state's first input seen: the current range (A), the
+        speed-change range (rad/s per cycle) or the load estimate's (A per rad/s per cycle)."""
         return {"current": self.current_range,
                 "speed_change": self.speed_change_range,
                 "load_estimate": self.load_estimate_range}[load_signal]
