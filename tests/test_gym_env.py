@@ -18,6 +18,24 @@ def test_env_passes_check_env(kwargs):
     check_env(SpeedControlEnv(**kwargs), skip_render_check=True)
 
 
+def test_the_load_estimate_observation_tells_the_floor_from_the_free_wheel():
+    from nfqdrive.control.task import SpeedTaskConfig
+
+    seen = {}
+    for load in ("air", "floor"):
+        env = SpeedControlEnv(SpeedTaskConfig(load_signal="load_estimate", load_prior=1.0),
+                              load=load, start="continue")
+        check_env(env, skip_render_check=True)
+        obs, _ = env.reset(seed=0)
+        assert obs[0] == 0.0  # the prior, less itself, before any speed change
+        rows = [env.step(6 if k < 3 else int(env.np_random.integers(7)))[0][0]
+                for k in range(150)]
+        seen[load] = float(np.median(rows[50:]))
+    # the estimate less the prior of 1: the free wheel's inertia (0.08 A per rad/s per cycle)
+    # well below it, the floor's (2.2) well above
+    assert seen["air"] < -0.7 and seen["floor"] > 0.7, seen
+
+
 def test_registered_env_truncates_after_100_steps():
     env = gym.make(ENV_ID)
     env.reset(seed=0)
