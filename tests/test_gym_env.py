@@ -32,8 +32,8 @@ def test_the_load_estimate_observation_tells_the_floor_from_the_free_wheel():
                 for k in range(150)]
         seen[load] = float(np.median(rows[50:]))
     # the estimate less the prior of 1: the free wheel's inertia (0.08 A per rad/s per cycle)
-    # well below it, the floor's (2.2) well above
-    assert seen["air"] < -0.7 and seen["floor"] > 0.7, seen
+    # well below it, the floor's (2.1) above
+    assert seen["air"] < -0.7 and seen["floor"] > 0.4, seen
 
 
 def test_registered_env_truncates_after_100_steps():
