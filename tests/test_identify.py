@@ -75,7 +75,9 @@ def test_it_measures_each_loads_estimate_and_the_prior_is_their_mean():
     plant = DCMotor(params, n_motors=3, load=["air", "floor", "heavy"])
     ident = identify(plant, SpeedTask(), seed=0)
     # the estimate is the inertia per torque and cycle, J / (k T): far apart for these loads
-    expected = plant._inertia / (params.torque_gain * params.cycle_time)
+    inertia = params.drive_inertia + np.array([params.load(name).extra_inertia
+                                               for name in ("air", "floor", "heavy")])  # kg m^2
+    expected = inertia / (params.torque_gain * params.cycle_time)
     np.testing.assert_allclose(ident.load_estimates, expected, rtol=0.25)
     prior = ident.load_prior()
     assert prior == pytest.approx(np.mean(ident.load_estimates))

@@ -22,10 +22,12 @@ def random_run(task: SpeedTask, cycles: int = 600, seed: int = 0):
 
 def test_the_estimate_is_each_loads_inertia_per_torque_and_cycle():
     params = MotorParams()
-    plant, _, run = random_run(SpeedTask(SpeedTaskConfig(band=5.0)))
+    _, _, run = random_run(SpeedTask(SpeedTaskConfig(band=5.0)))
     estimate = load_estimates(run.current, run.speed, prior=1.0, band=5.0)
     # J dw = T k (I - I_held): the estimate is J / (k T), A per rad/s of change per cycle
-    expected = plant._inertia / (params.torque_gain * params.cycle_time)
+    inertia = params.drive_inertia + np.array([params.load(name).extra_inertia
+                                               for name in LOADS])  # kg m^2
+    expected = inertia / (params.torque_gain * params.cycle_time)
     settled = np.median(estimate[len(estimate) // 2:], axis=0)
     np.testing.assert_allclose(settled, expected, rtol=0.3)
     assert settled[0] < settled[1] < settled[2]
