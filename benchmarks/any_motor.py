@@ -4,7 +4,7 @@ Run: ``.venv/bin/python -m benchmarks.any_motor [--seeds 0:10] [--workers 2] [--
 [--every-load] [--rerun-stale] [--set FIELD=VALUE ...] [--write]``
 
 Four ``nfqdrive sweep`` runs of the motor experiment with the recipe's defaults (6 000
-transitions, the identification included; pooled: 1.5x that):
+transitions, the identification included; pooled: 1.5x that, two networks fitted afresh):
 
 1. every preset but the Tribot's, learned and evaluated on its ``nominal`` load
    (``--every-load``: learned on each of its loads and evaluated on all);

@@ -122,7 +122,8 @@ def test_learn_on_a_simulated_preset_gives_the_controller_nfqdrive_motor_gives(t
 
 def test_pooled_learn_on_the_simulator_gives_nfqdrive_motors_controller_at_its_budget(tmp_path):
     """`nfqdrive motor --load air,floor,heavy` spreads 1.5x the single-load budget over the
-    loads; `learn` with one motor per load and that many episodes learns the same network."""
+    loads and fits two networks afresh at the end; `learn` with one motor per load, that many
+    episodes and final networks learns the same network."""
     import numpy as np
 
     from nfqdrive.control.nfq_controller import NFQController
@@ -130,12 +131,14 @@ def test_pooled_learn_on_the_simulator_gives_nfqdrive_motors_controller_at_its_b
     from nfqdrive.learning import Recipe, learn
     from nfqdrive.plants.dc_motor import DCMotor
 
-    tiny = {"relabel_targets": 1, "nfq": {"hidden": [6, 5], "epochs": 10}}
+    tiny = {"relabel_targets": 1, "offline_iterations": 4, "nfq": {"hidden": [6, 5], "epochs": 10}}
     s = setup(MotorExperimentConfig(recipe=Recipe().with_overrides({**tiny, "episodes": 6}),
                                     loads=("air", "floor", "heavy"), seed=1, curve_seeds=0))
     assert s.recipe.episodes == 3  # 6 x 1.5 / 3
+    assert s.recipe.final_networks == 2
     config = tmp_path / "recipe.json"
-    config.write_text(json.dumps({**tiny, "episodes": s.recipe.episodes}))
+    config.write_text(json.dumps({**tiny, "episodes": s.recipe.episodes,
+                                  "final_networks": s.recipe.final_networks}))
     result = CliRunner().invoke(app, ["learn", "--plant", "sim", "--motors", "3", "--load",
                                       "air,floor,heavy", "--seed", "1", "--out",
                                       str(tmp_path / "run"), "--config", str(config),

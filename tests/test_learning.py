@@ -57,6 +57,14 @@ def test_recipe_round_trips_overrides_and_rejects_unknown_fields(tmp_path):
         Recipe.load(path)
 
 
+def test_a_pooled_recipe_spreads_its_budget_over_the_loads_and_fits_final_networks():
+    pooled = Recipe().pooled(3, 1.5, 2)
+    assert pooled.episodes == 30 and pooled.final_networks == 2  # 60 x 1.5 / 3
+    assert pooled.relabel_targets == Recipe().relabel_targets  # the rest unchanged
+    assert Recipe(final_networks=4).pooled(3, 1.5, 2).final_networks == 4  # at least
+    assert Recipe().pooled(200, 1.5, 0).episodes == Recipe().episodes_per_fit  # one NFQ call
+
+
 def test_horizons_are_stated_in_seconds_and_follow_the_cycle_time():
     recipe = Recipe()
     assert recipe.discount(0.033) == pytest.approx(0.95, abs=1e-12)

@@ -87,11 +87,18 @@ def test_pooled_loads_learn_one_network_and_are_scored_on_a_held_out_load(tmp_pa
     from nfqdrive.experiments.motor import MotorExperimentConfig, setup
     from nfqdrive.nfq import NFQConfig
 
-    recipe = Recipe(episodes=6, relabel_targets=1, nfq=NFQConfig(hidden=(6, 5), epochs=10))
+    recipe = Recipe(episodes=6, relabel_targets=1, offline_iterations=4,
+                    nfq=NFQConfig(hidden=(6, 5), epochs=10))
     config = MotorExperimentConfig(recipe=recipe, loads=("air", "floor", "heavy"),
                                    eval_tasks=3, curve_seeds=0)
     s = setup(config)
     assert s.recipe.episodes == 3  # 1.5 x 6 episodes spread over three loads
+    assert s.recipe.final_networks == 2  # pooled: two networks fitted afresh at the end
+    assert setup(MotorExperimentConfig(loads=("floor",))).recipe.final_networks == 0
+    more = Recipe(final_networks=3)
+    assert setup(MotorExperimentConfig(recipe=more, loads=config.loads)).recipe.final_networks == 3
+    with pytest.raises(ValueError, match="pooled_final_networks"):
+        MotorExperimentConfig(pooled_final_networks=-1)
     assert s.task.load_signal == "load_estimate"  # the current alone cannot tell the loads apart
     assert setup(MotorExperimentConfig(loads=("floor",))).task.load_signal == "current"
     metrics = run_motor_experiment(tmp_path, config)

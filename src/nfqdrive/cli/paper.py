@@ -52,7 +52,8 @@ def motor(
     ] = "tribot-re35",
     load: Annotated[str, typer.Option(
         "--load", help="Load learned on, or several comma-separated (pooled: one network from "
-        "episodes on all, 1.5x the single-load budget, also scored on a held-out load); the "
+        "episodes on all, 1.5x the single-load budget, two networks fitted afresh at the end, "
+        "also scored on a held-out load); the "
         "preset's loads, e.g. air, floor, heavy for the Tribot.")] = "",
     band: Annotated[float | None, typer.Option(
         "--band", help="The band, rad/s (default: the drive's free reachable speed / 24, at "

@@ -48,6 +48,11 @@ class MotorExperimentConfig:
     pooled_budget: float = 1.5
     """Pooled learning uses this share of the single-load budget (transitions), spread over
     the loads."""
+    pooled_final_networks: int = 2
+    """Pooled learning fits at least this many networks afresh on all of the run's data once
+    it is over (:attr:`Recipe.final_networks <nfqdrive.learning.Recipe.final_networks>`, the
+    larger of the two; the controller averages them in): training time, no interaction.
+    Single-load learning keeps the recipe's."""
     seed: int = 0
     """Seeds the learning run (plant noise, targets, exploration, network)."""
     eval_tasks: int = EVAL_TASKS
@@ -67,16 +72,16 @@ class MotorExperimentConfig:
             raise ValueError("need eval_tasks >= 1, curve_seeds >= 0 and seed >= 0")
         if self.band is not None and not self.band > 0:
             raise ValueError(f"band must be > 0 rad/s, got {self.band}")
-        if not self.pooled_budget > 0:
-            raise ValueError(f"pooled_budget must be > 0, got {self.pooled_budget}")
+        finals = self.pooled_final_networks
+        if not self.pooled_budget > 0 or type(finals) is not int or finals < 0:
+            raise ValueError(f"need pooled_budget > 0, pooled_final_networks >= 0: "
+                             f"{self.pooled_budget}, {finals!r}")
 
     def to_dict(self) -> dict:
         """JSON-able dict."""
-        return {"recipe": self.recipe.to_dict(), "motor": self.motor, "band": self.band,
-                "loads": list(self.loads), "pooled_budget": self.pooled_budget,
-                "seed": self.seed, "eval_tasks": self.eval_tasks, "eval_seed": self.eval_seed,
-                "eval_loads": None if self.eval_loads is None else list(self.eval_loads),
-                "curve_seeds": self.curve_seeds}
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {**fields, "recipe": self.recipe.to_dict(), "loads": list(self.loads),
+                "eval_loads": None if self.eval_loads is None else list(self.eval_loads)}
 
 
 @dataclass(frozen=True)
@@ -102,9 +107,7 @@ def setup(config: MotorExperimentConfig) -> Setup:
     recipe, signal = config.recipe, "current"
     if len(loads) > 1:  # the current alone cannot tell loads apart (task.py)
         evaluated, signal = (*evaluated, held_out_load(loads)), POOLED_LOAD_SIGNAL
-        episodes = max(config.recipe.episodes_per_fit,
-                       round(config.recipe.episodes * config.pooled_budget / len(loads)))
-        recipe = dataclasses.replace(recipe, episodes=episodes)
+        recipe = recipe.pooled(len(loads), config.pooled_budget, config.pooled_final_networks)
     return Setup(params, SpeedTaskConfig(band=band, load_signal=signal), loads, evaluated, recipe)
 
 
@@ -167,8 +170,7 @@ def run_motor_experiment(
         "training_seconds": result.training_seconds, "learning_wall_seconds": wall,
         "trained_on": "+".join(names), "seed": config.seed, "controllers": {"nfq": {}},
         "identification": result.identification.to_dict(),
-        "bang_bang_steps_outside_band": {}, "bang_bang_never_entered": {},
-    }
+        "bang_bang_steps_outside_band": {}, "bang_bang_never_entered": {}}
     runs = {}
     for name, b in benches.items():
         metrics["controllers"]["nfq"][name], runs[name] = b.score(controller)
@@ -328,10 +330,8 @@ def trial(settings: dict, seed: int) -> dict:
     fields, ``nfq`` nested, and ``motor``, ``loads``, ``band``, ``eval_loads``) at ``seed``; the
     optimality ratio and settled fraction on every evaluation load (``optimality_ratio.<load>``),
     the run's data and time, and the controller under ``files``."""
-    own = {f.name for f in dataclasses.fields(MotorExperimentConfig)} - {"recipe", "seed",
-                                                                         "curve_seeds"}
-    experiment = {k: (tuple(v) if isinstance(v, list) else v)
-                  for k, v in settings.items() if k in own}
+    own = set(MotorExperimentConfig.__dataclass_fields__) - {"recipe", "seed", "curve_seeds"}
+    experiment = {k: tuple(v) if type(v) is list else v for k, v in settings.items() if k in own}
     if isinstance(experiment.get("loads"), str):
         experiment["loads"] = tuple(experiment["loads"].split("+"))
     recipe = Recipe().with_overrides({k: v for k, v in settings.items() if k not in own})

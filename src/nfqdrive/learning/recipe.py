@@ -202,6 +202,14 @@ class Recipe:
         """Inverse of :meth:`to_dict`; missing fields take their defaults, unknown ones raise."""
         return cls().with_overrides(data)
 
+    def pooled(self, n_loads: int, budget: float, final_networks: int) -> Recipe:
+        """This recipe for learning one network over ``n_loads`` loads side by side (one motor
+        per load): ``budget`` times its transitions spread over the loads (at least one NFQ
+        call's episodes), and at least ``final_networks`` networks fitted afresh at the end."""
+        episodes = max(self.episodes_per_fit, round(self.episodes * budget / n_loads))
+        return dataclasses.replace(self, episodes=episodes,
+                                   final_networks=max(self.final_networks, final_networks))
+
     def with_overrides(self, overrides: dict[str, Any]) -> Recipe:
         """This recipe with the fields in ``overrides`` replaced (``nfq`` may be a partial
         dict of NFQConfig fields). Unknown fields raise a ValueError naming them."""
