@@ -54,7 +54,7 @@ from nfqdrive.export import (
     fold,
     load_controller,
 )
-from nfqdrive.export.c_export import MCU_CFLAGS, STRICT_CFLAGS, generate_c
+from nfqdrive.export.c_export import MCU_CFLAGS, STRICT_CFLAGS, diagonal_blocks, generate_c
 from nfqdrive.export.network import fingerprint
 from nfqdrive.nfq.qfunction import FORMAT_NAME, FORMAT_VERSION, QFunction
 from nfqdrive.plants import Reading
@@ -317,6 +317,24 @@ def test_numpy_parity(controller, states, tmp_path):
         a = controller.q.greedy(np.array([s[0], u0, target - s[3], s[3]]))
         assert policy.last_action == a
         assert u == np.clip(u0 + controller.task.action_values[a], cfg.u_min, cfg.u_max)
+
+
+def test_an_averaged_controller_is_exported_as_its_members_blocks(tmp_path):
+    """An averaged controller's later layers are block-diagonal; the C source and the NumPy
+    loader keep each member's block, not the zeros between (the parity tests above check
+    that the decisions stay the same)."""
+    averaged, dense = _make("averaged"), _make("trained")
+    source = generate_c(fold(averaged))["nfq_policy.c"]
+    assert "static const float w1[3][6][8]" in source  # three members of 8-6 units
+    assert "static const float w2[3][1][6]" in source  # each member's output unit
+    assert re.search(r"static const float w1\[\d+\]\[\d+\] ", generate_c(fold(dense))[
+        "nfq_policy.c"])  # one network: its dense matrix
+    loader = _import_loader(export_numpy(averaged, tmp_path)[0]).load(tmp_path / "nfq_policy.npz")
+    assert [w.shape for w, _ in loader._rest[:2]] == [(3, 8, 6), (3, 6, 1)]
+    w = np.kron(np.eye(3), np.ones((2, 4)))  # three blocks of 2 x 4
+    assert diagonal_blocks(w) == 3
+    w[0, -1] = 1e-30  # one weight off the diagonal blocks: dense
+    assert diagonal_blocks(w) == 1 and diagonal_blocks(np.ones((4, 6))) == 1
 
 
 def test_numpy_sequence_without_nfqdrive(controller, tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 import textwrap
@@ -140,6 +141,29 @@ def _state_layout(policy: FoldedPolicy, uname: str) -> str:
     return "\n".join(lines)
 
 
+def diagonal_blocks(w: np.ndarray) -> int:
+    """The most equal blocks on the diagonal of ``w`` (out, in) outside which every weight is
+    exactly 0 -- the layout :meth:`QFunction.average <nfqdrive.nfq.QFunction.average>` gives
+    an averaged controller's later layers -- or 1."""
+    n_out, n_in = w.shape
+    rows, cols = np.indices(w.shape)
+    for k in range(math.gcd(n_out, n_in), 1, -1):
+        if n_out % k or n_in % k:
+            continue
+        if not np.any(w[rows // (n_out // k) != cols // (n_in // k)]):
+            return k
+    return 1
+
+
+def _blocks(name: str, w: np.ndarray, k: int, comment: str) -> str:
+    n_out, n_in = w.shape[0] // k, w.shape[1] // k
+    blocks = [w[m * n_out:(m + 1) * n_out, m * n_in:(m + 1) * n_in] for m in range(k)]
+    text = ",\n".join("    {\n" + ",\n".join("     {" + _array(row, indent="      ") + "}"
+                                                for row in block) + "\n    }"
+                       for block in blocks)
+    return (f"/* {comment} */\nstatic const float {name}[{k}][{n_out}][{n_in}] = {{\n{text}\n}};")
+
+
 _TANH_DEF = """
 /* tanh from one expf: exact at the limits (expf overflow gives 1 - 0, underflow -1) and
  * within a few float32 ulps elsewhere, so only expf is needed from the maths library. */
@@ -184,16 +208,29 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
                      f"{ind}    z += w_out[k] * h{i - 1}[k];",
                      f"{ind}}}"]
         else:
-            weights.append(_matrix(f"w{i}", w.astype(np.float32), f"hidden layer {i} weights"))
+            blocks = diagonal_blocks(w)
+            rows, cols = n_out // blocks, n_in // blocks
+            if blocks > 1:  # an averaged controller: each member's block, not the zeros between
+                weights.append(_blocks(f"w{i}", w.astype(np.float32), blocks,
+                                       f"hidden layer {i} weights: {blocks} blocks on the "
+                                       "diagonal, one per averaged network (0 between them)"))
+                loop, t, wij = [f"{ind}for (m = 0; m < {blocks}; ++m) {{"], ind + "    ", "[m]"
+                row0, col0 = f"m * {rows} + ", f"m * {cols} + "
+            else:
+                weights.append(_matrix(f"w{i}", w.astype(np.float32),
+                                       f"hidden layer {i} weights"))
+                loop, t, wij, row0, col0 = [], ind, "", "", ""
             weights.append(_vector(f"b{i}", b.astype(np.float32), f"hidden layer {i} bias"))
             decls.append(f"    float h{i}[{n_out}];")
-            body += [f"{ind}for (j = 0; j < {n_out}; ++j) {{",
-                     f"{ind}    float s = b{i}[j];",
-                     f"{ind}    for (k = 0; k < {n_in}; ++k) {{",
-                     f"{ind}        s += w{i}[j][k] * h{i - 1}[k];",
-                     f"{ind}    }}",
-                     f"{ind}    h{i}[j] = nfq_tanh(s);",
-                     f"{ind}}}"]
+            body += [*loop,
+                     f"{t}for (j = 0; j < {rows}; ++j) {{",
+                     f"{t}    float s = b{i}[{row0}j];",
+                     f"{t}    for (k = 0; k < {cols}; ++k) {{",
+                     f"{t}        s += w{i}{wij}[j][k] * h{i - 1}[{col0}k];",
+                     f"{t}    }}",
+                     f"{t}    h{i}[{row0}j] = nfq_tanh(s);",
+                     f"{t}}}",
+                     *([f"{ind}}}"] if loop else [])]
     ts = c_float(policy.target_scale)
     if policy.output == "sigmoid":
         q_expr = f"(1.0f / (1.0f + expf(-z))) / {ts}"
@@ -213,6 +250,7 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         "action_values": ", ".join(c_float(v) for v in policy.action_values),
         "weights": "\n\n".join(weights), "h0": h0, "declarations": "\n".join(decls),
         "body": "\n".join(body), "q_expr": q_expr,
+        "block_index": ", m" if any(diagonal_blocks(w) > 1 for w, _ in policy.rest[:-1]) else "",
         "tanh_def": _TANH_DEF if policy.rest else "",
         "load_signal": policy.load_signal,
         "speed_change": int(policy.load_signal == "speed_change"),

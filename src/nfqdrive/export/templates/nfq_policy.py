@@ -86,6 +86,29 @@ DEFAULT_LOAD_SIGNAL = "current"
 _TANH_FORM = {"sigmoid": (0.5, 0.5, 0.5), "tanh": (1.0, 1.0, 0.0)}
 
 
+def _diagonal_blocks(wt: np.ndarray) -> np.ndarray:
+    """``wt`` (in, out) as its most equal diagonal blocks, (k, in / k, out / k), when every
+    weight outside them is exactly 0 (an averaged controller's later layers: one block per
+    averaged network), else ``wt`` itself."""
+    n_in, n_out = wt.shape
+    rows, cols = np.indices(wt.shape)
+    for k in range(math.gcd(n_in, n_out), 1, -1):
+        if n_in % k == 0 and n_out % k == 0 and not np.any(
+                wt[rows // (n_in // k) != cols // (n_out // k)]):
+            a, c = n_in // k, n_out // k
+            return np.stack([wt[m * a:(m + 1) * a, m * c:(m + 1) * c] for m in range(k)])
+    return wt
+
+
+def _layer(h: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """h @ w for a dense ``w`` (in, out) or one stored as diagonal blocks (k, in/k, out/k)."""
+    if w.ndim == 2:
+        return h @ w
+    k, n_in, n_out = w.shape
+    lead = h.shape[:-1]
+    return (h.reshape(*lead, k, 1, n_in) @ w).reshape(*lead, k * n_out)
+
+
 class PolicyFileError(ValueError):
     """The controller file is unreadable, of another format or version, or inconsistent."""
 
@@ -153,7 +176,7 @@ class Policy:
         w0t, b0 = folded[0]
         self._w_state = np.ascontiguousarray(w0t[:4])  # (4, h1)
         self._bias = b0[None, :] + self.action_values[:, None] @ w0t[4:]  # (n_actions, h1)
-        self._rest = folded[1:]
+        self._rest = [(_diagonal_blocks(w), b) for w, b in folded[1:]]
         self._du = [float(v) for v in self.action_values]
         self._state = np.zeros(4)
         self.u = 0.0
@@ -189,7 +212,7 @@ class Policy:
         h = (states @ self._w_state)[..., None, :] + self._bias
         for w, b in self._rest:
             np.tanh(h, out=h)
-            h = h @ w
+            h = _layer(h, w)
             h += b
         return h[..., 0]
 
@@ -257,7 +280,7 @@ class Policy:
         h = s @ self._w_state + self._bias
         for w, b in self._rest:
             np.tanh(h, out=h)
-            h = h @ w
+            h = _layer(h, w)
             h += b
         a = int(h.argmin())
         self.last_action = a
