@@ -189,6 +189,7 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
     ]
     decls: list[str] = []
     body: list[str] = []
+    block_index = ""  # the block loop's variable, declared only where a layer has blocks
     ind = " " * 8
     if policy.rest:
         decls.append(f"    float h0[{h0}];")
@@ -216,6 +217,7 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
                                        "diagonal, one per averaged network (0 between them)"))
                 loop, t, wij = [f"{ind}for (m = 0; m < {blocks}; ++m) {{"], ind + "    ", "[m]"
                 row0, col0 = f"m * {rows} + ", f"m * {cols} + "
+                block_index = ", m"
             else:
                 weights.append(_matrix(f"w{i}", w.astype(np.float32),
                                        f"hidden layer {i} weights"))
@@ -250,7 +252,7 @@ def generate_c(policy: FoldedPolicy, name: str = "nfq_policy",
         "action_values": ", ".join(c_float(v) for v in policy.action_values),
         "weights": "\n\n".join(weights), "h0": h0, "declarations": "\n".join(decls),
         "body": "\n".join(body), "q_expr": q_expr,
-        "block_index": ", m" if any(diagonal_blocks(w) > 1 for w, _ in policy.rest[:-1]) else "",
+        "block_index": block_index,
         "tanh_def": _TANH_DEF if policy.rest else "",
         "load_signal": policy.load_signal,
         "speed_change": int(policy.load_signal == "speed_change"),
